@@ -1,0 +1,46 @@
+# The two commands a newcomer runs: `make demo` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+export DVC_NO_ANALYTICS := 1
+export HF_HUB_DISABLE_TELEMETRY := 1
+export TOKENIZERS_PARALLELISM := false
+
+.PHONY: demo test install install-dev sample repro ui clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -e .
+	touch $@
+
+$(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -e ".[dev]"
+	touch $@ $(VENV)/.installed
+
+install: $(VENV)/.installed
+
+install-dev: $(VENV)/.installed-dev
+
+sample: install
+	$(BIN)/dygenc sample data
+
+repro: install
+	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/dvc repro
+
+demo: sample repro
+	@echo
+	@echo "Done. Results:"
+	@echo "  metrics:     $(BIN)/dvc metrics show"
+	@echo "  shards:      artifacts/shards/ (inspect: $(BIN)/dygenc inspect artifacts/shards/val | head)"
+	@echo "  experiments: $(BIN)/mlflow ui   (run from this folder, then open http://127.0.0.1:5000)"
+
+test: install-dev
+	$(BIN)/python -m pytest
+
+ui: install
+	$(BIN)/mlflow ui
+
+clean:
+	rm -rf artifacts checkpoints

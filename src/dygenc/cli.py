@@ -1,0 +1,148 @@
+"""The ``dygenc`` command: one subcommand per DVC stage, plus ``inspect`` and ``answer``.
+
+Every subcommand reads ``params.yaml`` (``--params``); its flags override single values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from dygenc.data.graphs import DataError, normalize_times
+from dygenc.params import ParamsError, load_params
+
+
+def _sample(args, params) -> None:
+    from dygenc.data.sample import write_sample
+
+    cfg = params.sample
+    sizes = {"train": args.train_questions or cfg.train_questions, "val": args.val_questions or cfg.val_questions}
+    written = write_sample(args.dir, args.seed if args.seed is not None else cfg.seed, sizes)
+    print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in written.items())} to {args.dir}")
+
+
+def _prepare(args, params) -> None:
+    from dygenc.data.pipeline import prepare
+    from dygenc.io import write_json
+
+    cfg = params.prepare
+    if args.dataset:
+        cfg.dataset = args.dataset
+    if args.split:
+        cfg.splits = args.split
+    if args.max_graphs is not None:
+        cfg.max_graphs = args.max_graphs or None
+    params.validate()
+    stats = prepare(args.raw, args.out, cfg)
+    if args.metrics:
+        write_json(args.metrics, stats)
+
+
+def _embed(args, params) -> None:
+    from dygenc.data.pipeline import embed
+    from dygenc.io import write_json
+
+    cfg = params.embed
+    if args.encoder:
+        cfg.encoder = args.encoder
+    if args.cache_dir:
+        cfg.cache_dir = args.cache_dir
+    stats = embed(args.shards, args.out, cfg)
+    if args.metrics:
+        write_json(args.metrics, stats)
+
+
+def _inspect(args, params) -> None:
+    from dygenc.data.graphs import textualize
+    from dygenc.data.pipeline import split_dirs
+    from dygenc.data.shards import iter_episodes
+
+    for split_dir in split_dirs(args.shard_dir):
+        for episode, _ in iter_episodes(split_dir):
+            if args.format == "text":
+                print(f"# episode {episode.episode_id} ({split_dir.name})")
+                for f in episode.frames:
+                    print(textualize(f.graph, f.frame_id))
+                for q in episode.questions:
+                    print(f"Q [{q.type}] {q.question} -> {q.answer}  choices: {q.choices}")
+                continue
+            print(json.dumps(episode_record(episode)))
+
+
+def episode_record(episode) -> dict:
+    """An episode in the SPEC's episode format, with ``frame_id`` and ``t_norm`` on every frame."""
+    t_norm = normalize_times([f.t for f in episode.frames])
+    frames = [
+        {
+            "frame_id": f.frame_id,
+            "t": f.t,
+            "t_norm": tn,
+            "nodes": [{"id": str(i), "label": label} for i, label in enumerate(f.graph.nodes)],
+            "edges": [{"source": str(s), "target": str(d), "label": label} for s, d, label in f.graph.edges],
+        }
+        for f, tn in zip(episode.frames, t_norm)
+    ]
+    qa = []
+    for q in episode.questions:
+        own = normalize_times([f.t for f in episode.question_frames(q)])
+        qa.append({
+            "question_id": q.question_id, "question": q.question, "answer": q.answer, "type": q.type,
+            "choices": q.choices, "frame_ids": q.frame_ids, "t_norm": own,
+            **({"categories": q.categories} if q.categories else {}),
+        })  # fmt: skip
+    return {"episode_id": episode.episode_id, "frames": frames, "qa": qa}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dygenc", description=__doc__.splitlines()[0])
+    parser.add_argument("--params", default="params.yaml", help="parameters file (default: params.yaml)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("sample", help="write the embedded STAR-format sample")
+    p.add_argument("dir", type=Path)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--train-questions", type=int)
+    p.add_argument("--val-questions", type=int)
+    p.set_defaults(run=_sample)
+
+    p = sub.add_parser("prepare", help="raw STAR / AGQA / episode files -> deduplicated WebDataset shards")
+    p.add_argument("--dataset", choices=("star", "agqa", "episodes"))
+    p.add_argument("--raw", type=Path, required=True, help="raw data folder (or one episodes .jsonl file)")
+    p.add_argument("--out", type=Path, required=True, help="shard folder to write (one sub-folder per split)")
+    p.add_argument("--split", action="append", help="split to prepare (repeatable; default from params)")
+    p.add_argument("--max-graphs", type=int, help="cap on kept graphs for capped splits (0: no cap)")
+    p.add_argument("--metrics", type=Path, help="also write the statistics to this JSON file")
+    p.set_defaults(run=_prepare)
+
+    p = sub.add_parser("embed", help="embed every distinct label and question once (cached)")
+    p.add_argument("--shards", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--encoder", help="sentence-transformers / Hugging Face encoder id or path")
+    p.add_argument("--cache-dir", help="embedding cache folder")
+    p.add_argument("--metrics", type=Path)
+    p.set_defaults(run=_embed)
+
+    p = sub.add_parser("inspect", help="print every episode of a shard folder after preprocessing")
+    p.add_argument("shard_dir", type=Path, help="a split folder, or the folder holding the splits")
+    p.add_argument("--format", choices=("jsonl", "text"), default="jsonl")
+    p.set_defaults(run=_inspect)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        params = load_params(args.params)
+        args.run(args, params)
+    except (DataError, ParamsError, FileNotFoundError) as err:
+        print(f"dygenc {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:  # `dygenc inspect ... | head`
+        return 0
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

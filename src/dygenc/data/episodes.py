@@ -1,0 +1,148 @@
+"""Reader for the episode JSONL format, the robot's own and what ``dygenc answer`` reads.
+
+One JSON object per line::
+
+    {"episode_id": "...",
+     "frames": [{"t": 0.0, "nodes": [{"id": "p", "label": "person"}, ...],
+                 "edges": [{"source": "p", "target": "f", "label": "open"}, ...]}, ...],
+     "qa": [{"question": "...", "answer": "...", "type": "...", "choices": [...]}]}
+
+``t`` is any increasing number; ``qa`` may be absent and ``answer``/``type``/``choices`` are optional.
+A frame may carry its own ``frame_id``; otherwise its position in the file is used.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Iterator
+
+from dygenc.data.graphs import (
+    DataError,
+    DropCounts,
+    Episode,
+    Frame,
+    GraphBuilder,
+    Question,
+    assemble_episode,
+    normalize_answer,
+)
+
+
+def parse_episode(obj: object, where: str) -> tuple[str, list[Frame], list[Question]]:
+    """Validates one episode object; every error names ``where`` and the offending field."""
+    if not isinstance(obj, dict):
+        raise DataError(f"{where}: an episode must be a JSON object")
+    for name in ("episode_id", "frames"):
+        if name not in obj:
+            raise DataError(f"{where}: missing field {name!r}")
+    episode_id = str(obj["episode_id"])
+    raw_frames = obj["frames"]
+    if not isinstance(raw_frames, list) or not raw_frames:
+        raise DataError(f"{where}: episode {episode_id} has no frames")
+    frames = []
+    previous_t = None
+    for i, raw in enumerate(raw_frames):
+        fwhere = f"{where}: episode {episode_id} frame {i}"
+        if not isinstance(raw, dict):
+            raise DataError(f"{fwhere}: a frame must be a JSON object")
+        t = raw.get("t")
+        if isinstance(t, bool) or not isinstance(t, (int, float)):
+            raise DataError(f"{fwhere}: field 't' must be a number, got {t!r}")
+        if previous_t is not None and t <= previous_t:
+            raise DataError(f"{fwhere}: 't' must increase (got {t} after {previous_t})")
+        previous_t = t
+        builder = GraphBuilder()
+        for node in _list(raw, "nodes", fwhere):
+            if not isinstance(node, dict) or "id" not in node or "label" not in node:
+                raise DataError(f"{fwhere}: every node needs 'id' and 'label', got {node!r}")
+            builder.add_node(str(node["id"]), str(node["label"]))
+        for edge in _list(raw, "edges", fwhere):
+            if not isinstance(edge, dict) or not {"source", "target", "label"} <= edge.keys():
+                raise DataError(f"{fwhere}: every edge needs 'source', 'target' and 'label', got {edge!r}")
+            try:
+                builder.add_edge(str(edge["source"]), str(edge["target"]), str(edge["label"]))
+            except DataError as err:
+                raise DataError(f"{fwhere}: {err}") from None
+        frames.append(Frame(str(raw.get("frame_id", i)), float(t), builder.build()))
+    questions = []
+    qa = obj.get("qa") or []
+    if not isinstance(qa, list):
+        raise DataError(f"{where}: episode {episode_id} field 'qa' must be a list")
+    for j, item in enumerate(qa):
+        qwhere = f"{where}: episode {episode_id} qa {j}"
+        if not isinstance(item, dict) or not isinstance(item.get("question"), str):
+            raise DataError(f"{qwhere}: missing field 'question'")
+        choices = item.get("choices") or []
+        if not isinstance(choices, list):
+            raise DataError(f"{qwhere}: field 'choices' must be a list")
+        answer = item.get("answer")
+        questions.append(
+            Question(
+                question_id=str(item.get("question_id", f"{episode_id}/{j}")),
+                question=item["question"],
+                answer=normalize_answer(str(answer)) if answer is not None else None,
+                type=item.get("type"),
+                choices=[normalize_answer(str(c)) for c in choices],
+            )
+        )
+    return episode_id, frames, questions
+
+
+def _list(obj: dict, name: str, where: str) -> list:
+    value = obj.get(name, [])
+    if not isinstance(value, list):
+        raise DataError(f"{where}: field {name!r} must be a list")
+    return value
+
+
+def iter_episode_lines(path: Path) -> Iterator[tuple[object, str]]:
+    """(parsed object, "file:line") for every non-blank line of a JSONL file."""
+    if not path.is_file():
+        raise DataError(f"missing file {path}")
+    seen = False
+    with path.open(encoding="utf-8") as handle:
+        for lineno, line in enumerate(handle, 1):
+            if not line.strip():
+                continue
+            seen = True
+            where = f"{path}:{lineno}"
+            try:
+                yield json.loads(line), where
+            except json.JSONDecodeError as err:
+                raise DataError(f"{where}: malformed JSON at column {err.colno}: {err.msg}") from None
+    if not seen:
+        raise DataError(f"{path} is empty")
+
+
+def split_files(raw: Path, split: str) -> list[Path]:
+    """``raw`` is one JSONL file, or a folder holding ``{split}.jsonl`` or ``{split}/*.jsonl``."""
+    if raw.is_file():
+        return [raw]
+    single = raw / f"{split}.jsonl"
+    if single.is_file():
+        return [single]
+    folder = raw / split
+    files = sorted(folder.glob("*.jsonl")) if folder.is_dir() else []
+    if not files:
+        raise DataError(f"no episode files for split {split!r}: expected {single} or {folder}/*.jsonl")
+    return files
+
+
+def read_episodes(
+    raw: Path, split: str, counts: DropCounts, max_graphs: int | None = None
+) -> Iterator[Episode]:
+    """Episodes of one split; an episode without questions is counted as skipped."""
+    seen_ids: set[str] = set()
+    for path in split_files(Path(raw), split):
+        for obj, where in iter_episode_lines(path):
+            episode_id, frames, questions = parse_episode(obj, where)
+            if episode_id in seen_ids:
+                raise DataError(f"{where}: episode id {episode_id!r} appears twice")
+            seen_ids.add(episode_id)
+            if not questions:
+                counts.records_skipped += 1
+                continue
+            episode = assemble_episode(episode_id, frames, questions, counts, max_graphs)
+            if episode is not None:
+                yield episode

@@ -1,0 +1,292 @@
+"""The data model every reader produces: graphs, frames, questions and episodes.
+
+One graph builder (:class:`GraphBuilder`) turns a frame's objects and labelled relations into a
+:class:`Graph`; one preprocessing function (:func:`select_frames`) applies the paper's rules (drop
+empty graphs, drop consecutive duplicates, keep original times, normalize per question).
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+import string
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+EDGE_LABEL_SEPARATOR = ", "
+
+
+class DataError(ValueError):
+    """A raw input that cannot be read, with the file and record that caused it."""
+
+
+@dataclass(frozen=True)
+class Graph:
+    """A textual scene graph: node labels and labelled directed edges ``(source, target, label)``."""
+
+    nodes: tuple[str, ...]
+    edges: tuple[tuple[int, int, str], ...]
+
+    @property
+    def is_empty(self) -> bool:
+        return not self.nodes
+
+    def to_json(self) -> dict:
+        return {"nodes": list(self.nodes), "edges": [list(e) for e in self.edges]}
+
+    @classmethod
+    def from_json(cls, obj: dict) -> "Graph":
+        return cls(
+            nodes=tuple(obj["nodes"]),
+            edges=tuple((int(s), int(t), str(label)) for s, t, label in obj["edges"]),
+        )
+
+
+class GraphBuilder:
+    """Collects one frame's nodes and relations, keyed by the reader's own ids.
+
+    Several labels on one ordered pair become one edge whose label joins them in order of arrival
+    ("holding, touching"). Nodes are ordered by key so that equal frames give equal graphs whatever
+    order the raw file lists them in.
+    """
+
+    def __init__(self) -> None:
+        self._labels: dict[str, str] = {}
+        self._relations: dict[tuple[str, str], list[str]] = {}
+
+    def add_node(self, key: str, label: str) -> None:
+        previous = self._labels.setdefault(key, label)
+        if previous != label:
+            raise DataError(f"node {key!r} has two labels: {previous!r} and {label!r}")
+
+    def add_edge(self, source: str, target: str, label: str) -> None:
+        for key in (source, target):
+            if key not in self._labels:
+                raise DataError(f"edge {source!r} -[{label}]-> {target!r} names unknown node {key!r}")
+        labels = self._relations.setdefault((source, target), [])
+        if label not in labels:
+            labels.append(label)
+
+    def build(self) -> Graph:
+        keys = sorted(self._labels, key=_natural_key)
+        index = {key: i for i, key in enumerate(keys)}
+        edges = sorted(
+            (index[s], index[t], EDGE_LABEL_SEPARATOR.join(labels))
+            for (s, t), labels in self._relations.items()
+        )
+        return Graph(nodes=tuple(self._labels[k] for k in keys), edges=tuple(edges))
+
+
+@functools.lru_cache(maxsize=65536)
+def _natural_key(key: str) -> tuple:
+    """Orders "o2" before "o10" and keeps any other string order stable."""
+    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", key))
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One key frame: its original id, its time (frame number or seconds) and its graph."""
+
+    frame_id: str
+    t: float
+    graph: Graph
+
+
+@dataclass
+class Question:
+    """A question about an episode, answered from the frames named by ``frame_ids``.
+
+    ``answer`` is the dataset's answer text (the LLM's target); :func:`normalize_answer` gives the
+    form used for scoring. ``categories`` holds dataset-specific groupings (AGQA's reasoning,
+    semantic, structural and answer-type categories).
+    """
+
+    question_id: str
+    question: str
+    answer: str | None = None
+    type: str | None = None
+    choices: list[str] = field(default_factory=list)
+    frame_ids: list[str] = field(default_factory=list)
+    categories: dict[str, list[str]] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "question_id": self.question_id,
+            "question": self.question,
+            "answer": self.answer,
+            "type": self.type,
+            "choices": list(self.choices),
+            "frame_ids": list(self.frame_ids),
+            "categories": {k: list(v) for k, v in self.categories.items()},
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict) -> "Question":
+        return cls(
+            question_id=obj["question_id"],
+            question=obj["question"],
+            answer=obj.get("answer"),
+            type=obj.get("type"),
+            choices=list(obj.get("choices") or []),
+            frame_ids=list(obj.get("frame_ids") or []),
+            categories={k: list(v) for k, v in (obj.get("categories") or {}).items()},
+        )
+
+
+@dataclass
+class Episode:
+    """A scene observed over time: its frames (sorted by time) and the questions asked about it."""
+
+    episode_id: str
+    frames: list[Frame]
+    questions: list[Question]
+
+    def frame_index(self) -> dict[str, int]:
+        return {frame.frame_id: i for i, frame in enumerate(self.frames)}
+
+    def question_frames(self, question: Question) -> list[Frame]:
+        index = self.frame_index()
+        try:
+            return [self.frames[index[f]] for f in question.frame_ids]
+        except KeyError as err:
+            raise DataError(
+                f"episode {self.episode_id}: question {question.question_id} names frame "
+                f"{err.args[0]!r}, which the episode does not hold"
+            ) from None
+
+    def to_json(self) -> dict:
+        return {
+            "episode_id": self.episode_id,
+            "frames": [
+                {"frame_id": f.frame_id, "t": f.t, **f.graph.to_json()} for f in self.frames
+            ],
+            "questions": [q.to_json() for q in self.questions],
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict) -> "Episode":
+        return cls(
+            episode_id=obj["episode_id"],
+            frames=[Frame(f["frame_id"], float(f["t"]), Graph.from_json(f)) for f in obj["frames"]],
+            questions=[Question.from_json(q) for q in obj["questions"]],
+        )
+
+
+@dataclass
+class DropCounts:
+    """What preprocessing removed, summed over a split."""
+
+    frames_seen: int = 0
+    empty_frames: int = 0
+    duplicate_frames: int = 0
+    questions_seen: int = 0
+    questions_without_frames: int = 0
+    questions_over_cap: int = 0
+    records_skipped: int = 0
+
+    def add(self, other: "DropCounts") -> None:
+        for name in self.__dataclass_fields__:
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+def select_frames(frames: Sequence[Frame], counts: DropCounts | None = None) -> list[Frame]:
+    """The paper's preprocessing of one question's frames (already in time order).
+
+    Frames with an empty graph are dropped, and so is a frame whose graph equals the previous kept
+    one; kept frames keep their original time so that durations survive deduplication.
+    """
+    kept: list[Frame] = []
+    for frame in frames:
+        if counts is not None:
+            counts.frames_seen += 1
+        if frame.graph.is_empty:
+            if counts is not None:
+                counts.empty_frames += 1
+            continue
+        if kept and kept[-1].graph == frame.graph:
+            if counts is not None:
+                counts.duplicate_frames += 1
+            continue
+        kept.append(frame)
+    return kept
+
+
+def normalize_times(times: Sequence[float]) -> list[float]:
+    """Maps a question's frame times to [0, 1]: (t - t_first) / (t_last - t_first); one frame gets 0."""
+    if not times:
+        return []
+    first, last = times[0], times[-1]
+    span = last - first
+    if span <= 0:
+        return [0.0 for _ in times]
+    return [(t - first) / span for t in times]
+
+
+def assemble_episode(
+    episode_id: str,
+    frames: Iterable[Frame],
+    questions: Iterable[Question],
+    counts: DropCounts,
+    max_graphs: int | None = None,
+) -> Episode | None:
+    """Applies :func:`select_frames` per question and keeps the union of the kept frames once.
+
+    ``frames`` holds every frame any question may use; each question's ``frame_ids`` names its own
+    (an empty list means all of them). Questions left with no frame, or with more than
+    ``max_graphs`` kept graphs, are dropped and counted. Returns ``None`` when no question is left.
+    """
+    by_id: dict[str, Frame] = {}
+    for frame in frames:
+        if frame.frame_id in by_id:
+            raise DataError(f"episode {episode_id}: frame {frame.frame_id!r} appears twice")
+        by_id[frame.frame_id] = frame
+    ordered = sorted(by_id.values(), key=lambda f: (f.t, f.frame_id))
+    kept_questions: list[Question] = []
+    used: dict[str, Frame] = {}
+    for question in questions:
+        counts.questions_seen += 1
+        if question.frame_ids:
+            wanted = set(question.frame_ids)
+            missing = wanted - by_id.keys()
+            if missing:
+                raise DataError(
+                    f"episode {episode_id}: question {question.question_id} names frames "
+                    f"{sorted(missing)} that the episode does not hold"
+                )
+            candidates = [f for f in ordered if f.frame_id in wanted]
+        else:
+            candidates = ordered
+        kept = select_frames(candidates, counts)
+        if not kept:
+            counts.questions_without_frames += 1
+            continue
+        if max_graphs is not None and len(kept) > max_graphs:
+            counts.questions_over_cap += 1
+            continue
+        question.frame_ids = [f.frame_id for f in kept]
+        used.update((f.frame_id, f) for f in kept)
+        kept_questions.append(question)
+    if not kept_questions:
+        return None
+    episode_frames = sorted(used.values(), key=lambda f: (f.t, f.frame_id))
+    return Episode(episode_id=episode_id, frames=episode_frames, questions=kept_questions)
+
+
+_PUNCTUATION = re.compile("[" + re.escape(string.punctuation.replace("/", "")) + "]")
+
+
+def normalize_answer(text: str) -> str:
+    """Scoring form of an answer: lower case, punctuation except "/" removed, "the " dropped."""
+    text = _PUNCTUATION.sub(" ", text.lower())
+    words = [w for w in text.split() if w != "the"]
+    return " ".join(words)
+
+
+def textualize(graph: Graph, t: int | float | str) -> str:
+    """The authors' text form of one graph, used by the full-text baselines and compression counts."""
+    nodes = ", ".join(f"{i}: {label}" for i, label in enumerate(graph.nodes))
+    edges = "; ".join(f"{s} {label} {d}" for s, d, label in graph.edges)
+    return f"Start of graph {t}\nNodes:\n{nodes}\nEdges:\n{edges}\nEnd of graph {t}"

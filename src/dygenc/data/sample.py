@@ -1,0 +1,448 @@
+"""The embedded sample: deterministic household episodes written in STAR's exact layout.
+
+A scene is a few *stations* (groups of objects the person can reach from one spot). The person walks
+between stations and performs actions (verb-object pairs from STAR's vocabulary) on the objects there;
+every frame is a STAR situation: person-object spatial relations at the current station, a contact
+relation and the action while it lasts, object-object relations, visible objects. Each graph state
+lasts a few frames, so consecutive duplicates are common, as in STAR.
+
+Questions come in STAR's four types and styles, four choices each, and every answer follows from the
+graphs:
+
+- Interaction: which object carried a verb edge, or which verb an object received;
+- Sequence: the action right before / after a named one;
+- Prediction: *routine* episodes perform a short routine, then repeat it and stop one action early;
+  the answer is the action the routine says comes next;
+- Feasibility: the object the person can reach (is near, at the same station) after a named action
+  or at the end, that supports the asked verb.
+
+Answers are drawn uniformly from every candidate that fits a question's text, so a model that only
+reads the question is near chance; ``answer_prior_accuracy`` measures exactly that.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+from dygenc.data.graphs import normalize_answer
+from dygenc.io import atomic_dir
+
+OBJECTS = (
+    "person", "broom", "picture", "closet/cabinet", "blanket", "window", "table", "paper/notebook",
+    "refrigerator", "pillow", "cup/glass/bottle", "shelf", "shoe", "medicine", "phone/camera", "box",
+    "sandwich", "book", "bed", "clothes", "mirror", "sofa/couch", "floor", "bag", "dish", "laptop",
+    "door", "towel", "food", "chair", "doorknob", "doorway", "groceries", "hands", "light", "vacuum",
+    "television",
+)  # fmt: skip
+RELATIONSHIPS = (
+    "on", "behind", "in_front_of", "on_the_side_of", "above", "beneath", "drinking_from",
+    "have_it_on_the_back", "wearing", "holding", "lying_on", "covered_by", "carrying", "eating",
+    "leaning_on", "sitting_on", "twisting", "writing_on", "standing_on", "touching", "wiping", "at",
+    "under", "near",
+)  # fmt: skip
+# verb -> (base, past, participle, action-class phrase)
+VERB_FORMS = {
+    "close": ("close", "closed", "closed", "close a {}"),
+    "drink": ("drink from", "drank from", "drunk from", "drink from a {}"),
+    "eat": ("eat", "ate", "eaten", "eat a {}"),
+    "grasp": ("grasp onto", "grasped onto", "grasped onto", "grasp onto a {}"),
+    "hold": ("hold", "held", "held", "hold a {}"),
+    "lie": ("lie on", "lay on", "lain on", "lie on a {}"),
+    "open": ("open", "opened", "opened", "open a {}"),
+    "put": ("put down", "put down", "put down", "put a {} somewhere"),
+    "sit": ("sit on", "sat on", "sat on", "sit on a {}"),
+    "stand": ("stand on", "stood on", "stood on", "stand on a {}"),
+    "take": ("take", "took", "taken", "take a {} from somewhere"),
+    "throw": ("throw", "threw", "thrown", "throw a {} somewhere"),
+    "tidy": ("tidy up", "tidied up", "tidied up", "tidy up a {}"),
+    "turn": ("turn on", "turned on", "turned on", "turn on a {}"),
+    "walk": ("walk through", "walked through", "walked through", "walk through a {}"),
+    "wash": ("wash", "washed", "washed", "wash a {}"),
+    "watch": ("watch", "watched", "watched", "watch a {}"),
+}
+VERBS = tuple(VERB_FORMS)
+PORTABLE = (
+    "broom", "picture", "blanket", "paper/notebook", "pillow", "cup/glass/bottle", "shoe", "medicine",
+    "phone/camera", "box", "sandwich", "book", "clothes", "bag", "dish", "laptop", "towel", "food",
+    "groceries", "vacuum",
+)  # fmt: skip
+FIXTURES = (
+    "closet/cabinet", "window", "table", "refrigerator", "shelf", "bed", "mirror", "sofa/couch",
+    "floor", "door", "chair", "doorknob", "doorway", "hands", "light", "television",
+)  # fmt: skip
+OPENABLE = ("door", "refrigerator", "closet/cabinet", "box", "laptop", "book", "window", "bag")
+VERB_OBJECTS = {
+    "open": OPENABLE,
+    "close": OPENABLE,
+    "take": PORTABLE,
+    "put": PORTABLE,
+    "hold": PORTABLE,
+    "throw": ("blanket", "pillow", "shoe", "clothes", "bag", "towel", "box", "food", "paper/notebook", "broom", "book"),
+    "tidy": ("closet/cabinet", "blanket", "clothes", "shelf", "table", "towel", "broom", "bed"),
+    "wash": ("cup/glass/bottle", "dish", "clothes", "table", "window", "mirror", "towel", "hands"),
+    "sit": ("chair", "sofa/couch", "bed", "table", "floor"),
+    "lie": ("bed", "sofa/couch", "floor", "blanket"),
+    "eat": ("sandwich", "food", "medicine"),
+    "drink": ("cup/glass/bottle",),
+    "watch": ("television", "picture", "laptop", "window", "mirror", "phone/camera", "book"),
+    "turn": ("light", "television", "laptop", "phone/camera"),
+    "grasp": ("doorknob",),
+    "stand": ("chair", "floor"),
+    "walk": ("doorway",),
+}
+CONTACT = {
+    "open": "touching", "close": "touching", "take": "holding", "put": "holding", "hold": "holding",
+    "throw": "holding", "tidy": "touching", "wash": "wiping", "sit": "sitting_on", "lie": "lying_on",
+    "eat": "eating", "drink": "drinking_from", "turn": "touching", "grasp": "twisting",
+    "stand": "standing_on", "watch": "in_front_of", "walk": "near",
+}  # fmt: skip
+SPATIAL = ("in_front_of", "near", "on_the_side_of")
+SUPPORT = ("on", "beneath", "on_the_side_of", "above")
+MIN_CANDIDATES = 4  # a question is asked only when its text admits at least this many answers
+QUESTION_TYPES = ("Interaction", "Sequence", "Prediction", "Feasibility")
+
+
+@dataclass(frozen=True)
+class Action:
+    verb: str
+    obj: str
+
+    @property
+    def forms(self) -> tuple[str, str, str, str]:
+        return VERB_FORMS[self.verb]
+
+    def phrase(self, form: int) -> str:
+        return f"{self.forms[form]} the {self.obj}"
+
+
+ACTIONS = tuple(Action(verb, obj) for verb in VERBS for obj in VERB_OBJECTS[verb])
+OBJECT_VERBS: dict[str, list[str]] = defaultdict(list)
+for _action in ACTIONS:
+    OBJECT_VERBS[_action.obj].append(_action.verb)
+ASKABLE_VERBS = tuple(v for v in VERBS if len(VERB_OBJECTS[v]) >= MIN_CANDIDATES)
+
+
+@dataclass
+class Scene:
+    stations: list[list[str]]  # objects reachable from one spot
+    routine: bool
+    plan: list[Action]
+
+    def station_of(self, obj: str) -> int:
+        return next(i for i, objs in enumerate(self.stations) if obj in objs)
+
+    @property
+    def objects(self) -> list[str]:
+        return [o for objs in self.stations for o in objs]
+
+
+def make_scene(rng: random.Random) -> Scene:
+    """Random stations and an action plan over them (a repeated routine for Prediction episodes)."""
+    while True:
+        fixtures = rng.sample(FIXTURES, rng.randint(2, 4))
+        items = rng.sample(PORTABLE, rng.randint(3, 6))
+        stations = [[f] for f in fixtures]
+        for item in items:
+            rng.choice(stations).append(item)
+        objects = {o for s in stations for o in s}
+        candidates = [a for a in ACTIONS if a.obj in objects]
+        if len(candidates) >= 6:
+            break
+    routine = rng.random() < 0.5
+    if routine:
+        pattern = rng.sample(candidates, rng.randint(2, 3))
+        prefix = [a for a in rng.sample(candidates, rng.randint(0, 2)) if a not in pattern]
+        plan = prefix + pattern + pattern[:-1]
+        plan.append(pattern[-1])  # the action the clip stops before (the Prediction answer)
+    else:
+        plan = []
+        for _ in range(rng.randint(2, 6)):
+            choice = rng.choice([a for a in candidates if not plan or a != plan[-1]])
+            plan.append(choice)
+    return Scene(stations=stations, routine=routine, plan=plan)
+
+
+@dataclass
+class FrameState:
+    station: int | None  # None while walking between stations
+    action: Action | None
+    spatial: dict[str, str]  # station object -> person's spatial relation to it
+
+
+def simulate(scene: Scene, rng: random.Random) -> list[FrameState]:
+    """Graph states over time; the last action of a routine episode is not performed (the clip
+    ends before it)."""
+    performed = scene.plan[:-1] if scene.routine else scene.plan
+    states: list[FrameState] = []
+    station: int | None = None
+    spatial: dict[str, str] = {}
+
+    def stay(action: Action | None, count: int) -> None:
+        for _ in range(count):
+            if rng.random() < 0.3 and spatial:  # the person shifts a little
+                obj = rng.choice(sorted(spatial))
+                spatial[obj] = rng.choice(SPATIAL)
+            states.append(FrameState(station, action, dict(spatial)))
+
+    for action in performed:
+        target = scene.station_of(action.obj)
+        if target != station:
+            if station is not None:
+                station, spatial = None, {}
+                stay(None, 1)
+            station = target
+            spatial = {o: rng.choice(SPATIAL) for o in scene.stations[station]}
+        stay(None, rng.randint(0, 1))
+        stay(action, rng.randint(1, 2))
+    stay(None, 1)
+    return states
+
+
+class StarWriter:
+    """Turns frame states into STAR situation records with the sample's class ids."""
+
+    def __init__(self) -> None:
+        self.object_id = {o: f"o{i:03d}" for i, o in enumerate(OBJECTS)}
+        self.relation_id = {r: f"r{i:03d}" for i, r in enumerate(RELATIONSHIPS)}
+        self.verb_id = {v: f"v{i:03d}" for i, v in enumerate(VERBS)}
+        self.action_id = {a: f"a{i:03d}" for i, a in enumerate(ACTIONS)}
+
+    def mapping_files(self) -> dict[str, str]:
+        return {
+            "object_classes.txt": "".join(f"{i} {o}\n" for o, i in self.object_id.items()),
+            "relationship_classes.txt": "".join(f"{i} {r}\n" for r, i in self.relation_id.items()),
+            "verb_classes.txt": "".join(f"{i} {v}\n" for v, i in self.verb_id.items()),
+            "action_classes.txt": "".join(
+                f"{i} {a.forms[3].format(a.obj)}\n" for a, i in self.action_id.items()
+            ),
+            "action_mapping.txt": "".join(
+                f"{i} {self.verb_id[a.verb]} {self.object_id[a.obj]}\n" for a, i in self.action_id.items()
+            ),
+        }
+
+    def situation(self, scene: Scene, state: FrameState, support: dict[str, str], rng: random.Random) -> dict:
+        person = self.object_id["person"]
+        pairs, labels, visible = [], [], []
+        here = scene.stations[state.station] if state.station is not None else []
+        for obj in scene.objects:
+            if obj in here or rng.random() < 0.25:
+                visible.append(obj)
+        if state.station is None:
+            pairs.append([person, self.object_id["floor"]])
+            labels.append(self.relation_id["standing_on"])
+            visible.append("floor")
+        for obj in here:
+            pairs.append([person, self.object_id[obj]])
+            labels.append(self.relation_id[state.spatial[obj]])
+        if state.action is not None:
+            pairs.append([person, self.object_id[state.action.obj]])
+            labels.append(self.relation_id[CONTACT[state.action.verb]])
+        for item, (relation, base) in support.items():
+            if item in visible and base in visible:
+                pairs.append([self.object_id[item], self.object_id[base]])
+                labels.append(self.relation_id[relation])
+        visible = list(dict.fromkeys(visible))
+        return {
+            "rel_pairs": pairs,
+            "rel_labels": labels,
+            "actions": [self.action_id[state.action]] if state.action is not None else [],
+            "bbox": [[round(rng.uniform(0, 400), 1), round(rng.uniform(0, 300), 1),
+                      round(rng.uniform(400, 640), 1), round(rng.uniform(300, 480), 1)] for _ in visible],
+            "bbox_labels": [self.object_id[o] for o in visible],
+        }  # fmt: skip
+
+
+def _choices(answer: str, pool: list[str], fallback: tuple[str, ...], rng: random.Random) -> list[str] | None:
+    """The answer and three distractors, preferring ``pool`` (things in the episode)."""
+    distractors = [p for p in dict.fromkeys(pool) if p != answer]
+    rng.shuffle(distractors)
+    rest = [f for f in fallback if f != answer and f not in distractors]
+    rng.shuffle(rest)
+    picked = (distractors + rest)[:3]
+    if len(picked) < 3:
+        return None
+    options = picked + [answer]
+    rng.shuffle(options)
+    return options
+
+
+def _object(name: str) -> str:
+    return f"The {name}."
+
+
+def _phrase(action: Action, form: int) -> str:
+    text = action.phrase(form)
+    return text[0].upper() + text[1:] + "."
+
+
+def make_questions(scene: Scene, states: list[FrameState], rng: random.Random):
+    """Every answerable question of the episode, by type: (template, question, answer, choices)."""
+    performed = scene.plan[:-1] if scene.routine else scene.plan
+    objects = scene.objects
+    out: dict[str, list[tuple[str, str, str, list[str]]]] = defaultdict(list)
+
+    def ask(qtype, template, question, answer, pool, fallback, render) -> None:
+        options = _choices(answer, pool, fallback, rng)
+        if options:
+            out[qtype].append((template, question, render(answer), [render(o) for o in options]))
+
+    def objects_for(verb: str) -> list[str]:
+        return [o for o in objects if o in VERB_OBJECTS[verb]]
+
+    def verb_phrase(obj: str, form: int):
+        return lambda verb: _phrase(Action(verb, obj), form)
+
+    by_verb: dict[str, set[str]] = defaultdict(set)
+    by_object: dict[str, set[str]] = defaultdict(set)
+    for a in performed:
+        by_verb[a.verb].add(a.obj)
+        by_object[a.obj].add(a.verb)
+    # Interaction: the only object a verb was applied to, the only verb an object received
+    for verb, objs in by_verb.items():
+        if verb in ASKABLE_VERBS and len(objs) == 1:
+            ask("Interaction", "T1", f"Which object was {VERB_FORMS[verb][2]} by the person?",
+                next(iter(objs)), objects_for(verb), VERB_OBJECTS[verb], _object)
+    for obj, verbs in by_object.items():
+        if len(OBJECT_VERBS[obj]) >= MIN_CANDIDATES and len(verbs) == 1:
+            ask("Interaction", "T2", f"What did the person do with the {obj}?",
+                next(iter(verbs)), [], tuple(OBJECT_VERBS[obj]), verb_phrase(obj, 1))
+    # Sequence: the neighbours of an action that occurs once
+    occurrences = Counter(performed)
+    once = [i for i, a in enumerate(performed) if occurrences[a] == 1]
+    for i in once:
+        a = performed[i]
+        for j, word, templates in ((i + 1, "after", ("T1", "T3")), (i - 1, "before", ("T2", "T4"))):
+            if not 0 <= j < len(performed):
+                continue
+            b = performed[j]
+            if b.verb in ASKABLE_VERBS:
+                ask("Sequence", templates[0], f"Which object did the person {b.forms[0]} {word} they {a.phrase(1)}?",
+                    b.obj, objects_for(b.verb), VERB_OBJECTS[b.verb], _object)
+            ask("Sequence", templates[1], f"What happened {word} the person {a.phrase(1)}?",
+                b, [p for p in performed if p != a], ACTIONS, lambda x: _phrase(x, 1))
+    # Prediction: the action the repeated routine says comes next
+    if scene.routine:
+        nxt = scene.plan[-1]
+        if len(OBJECT_VERBS[nxt.obj]) >= MIN_CANDIDATES:
+            ask("Prediction", "T1", f"What will the person do next with the {nxt.obj}?",
+                nxt.verb, [], tuple(OBJECT_VERBS[nxt.obj]), verb_phrase(nxt.obj, 0))
+        if nxt.verb in ASKABLE_VERBS:
+            ask("Prediction", "T2", f"Which object would the person {nxt.forms[0]} next?",
+                nxt.obj, objects_for(nxt.verb), VERB_OBJECTS[nxt.verb], _object)
+
+    # Feasibility: the one reachable object that supports a verb
+    def ask_reachable(template: str, reachable: list[str], exclude: str | None, when: str) -> None:
+        usable = [o for o in reachable if o != exclude]
+        verbs = [v for v in ASKABLE_VERBS if sum(o in VERB_OBJECTS[v] for o in usable) == 1]
+        if verbs:
+            verb = rng.choice(verbs)
+            (obj,) = [o for o in usable if o in VERB_OBJECTS[verb]]
+            elsewhere = tuple(o for o in VERB_OBJECTS[verb] if o not in usable)
+            ask("Feasibility", template, f"Which object is the person able to {VERB_FORMS[verb][0]} {when}?",
+                obj, [o for o in objects_for(verb) if o not in usable], elsewhere, _object)
+
+    for i in once:
+        a = performed[i]
+        ask_reachable("T1", scene.stations[scene.station_of(a.obj)], a.obj, f"after they {a.phrase(1)}")
+    final = next((s.station for s in reversed(states) if s.station is not None), None)
+    if final is not None:
+        ask_reachable("T2", scene.stations[final], None, "at the end")
+    return out
+
+
+def _video_id(rng: random.Random, taken: set[str]) -> str:
+    alphabet = "0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZ"
+    while True:
+        vid = "".join(rng.choice(alphabet) for _ in range(5))
+        if vid not in taken:
+            taken.add(vid)
+            return vid
+
+
+def generate_split(
+    n_questions: int, rng: random.Random, writer: StarWriter, taken: set[str], max_per_type: int = 2
+) -> list[dict]:
+    """STAR question records until each type holds a quarter of ``n_questions``."""
+    quota = {t: n_questions // 4 + (1 if i < n_questions % 4 else 0) for i, t in enumerate(QUESTION_TYPES)}
+    records: list[dict] = []
+    numbers: Counter = Counter()
+    while any(quota.values()):
+        scene = make_scene(rng)
+        states = simulate(scene, rng)
+        questions = make_questions(scene, states, rng)
+        if not any(quota[t] and questions.get(t) for t in QUESTION_TYPES):
+            continue
+        support = {}
+        for station in scene.stations:
+            base = station[0]
+            for item in station[1:]:
+                support[item] = (rng.choice(SUPPORT), base)
+        frame = rng.randint(0, 400)
+        situations = []
+        pace = rng.lognormvariate(0.0, 0.6)  # how many frames a state lasts, per episode
+        for state in states:
+            hold = 1 + int(rng.expovariate(1.0) * pace)
+            situation = writer.situation(scene, state, support, rng)
+            for _ in range(hold):
+                situations.append((f"{frame:06d}", situation))
+                frame += rng.randint(3, 12)
+        order = list(range(len(situations)))
+        rng.shuffle(order)  # STAR files do not list frames in order
+        video_id = _video_id(rng, taken)
+        start, end = int(situations[0][0]) / 30.0, int(situations[-1][0]) / 30.0
+        for qtype in QUESTION_TYPES:
+            candidates = questions.get(qtype, [])
+            rng.shuffle(candidates)
+            for template, question, answer, choices in candidates[: min(max_per_type, quota[qtype])]:
+                quota[qtype] -= 1
+                numbers[qtype] += 1
+                records.append({
+                    "question_id": f"{qtype}_{template}_{numbers[qtype]}",
+                    "question": question,
+                    "answer": answer,
+                    "choices": [{"choice_id": i, "choice": c} for i, c in enumerate(choices)],
+                    "video_id": video_id,
+                    "start": round(start, 2),
+                    "end": round(end, 2),
+                    "situations": {situations[i][0]: situations[i][1] for i in order},
+                })  # fmt: skip
+    return records
+
+
+def write_sample(out: str | Path, seed: int, split_sizes: dict[str, int]) -> dict[str, int]:
+    """Writes ``STAR_{split}.json`` and ``mapping_annotations/`` into ``out`` (replaced atomically)."""
+    rng = random.Random(seed)
+    writer = StarWriter()
+    taken: set[str] = set()
+    sizes = {}
+    with atomic_dir(out) as tmp:
+        mapping = tmp / "mapping_annotations"
+        mapping.mkdir()
+        for name, text in writer.mapping_files().items():
+            (mapping / name).write_text(text, encoding="utf-8")
+        for split, n in split_sizes.items():
+            records = generate_split(n, rng, writer, taken)
+            (tmp / f"STAR_{split}.json").write_text(json.dumps(records), encoding="utf-8")
+            sizes[split] = len(records)
+    return sizes
+
+
+def answer_prior_accuracy(train: list[dict], evaluate: list[dict]) -> dict[str, float]:
+    """Accuracy per type of the best question-only guess: the most frequent training answer for the
+    same question text (else for the same template), scored on ``evaluate``."""
+    by_text: dict[str, Counter] = defaultdict(Counter)
+    by_template: dict[str, Counter] = defaultdict(Counter)
+    for r in train:
+        answer = normalize_answer(r["answer"])
+        by_text[r["question"]][answer] += 1
+        by_template[r["question_id"].rsplit("_", 1)[0]][answer] += 1
+    hits: dict[str, list[int]] = defaultdict(list)
+    for r in evaluate:
+        counter = by_text.get(r["question"]) or by_template[r["question_id"].rsplit("_", 1)[0]]
+        guess = counter.most_common(1)[0][0] if counter else ""
+        hits[r["question_id"].split("_", 1)[0]].append(int(guess == normalize_answer(r["answer"])))
+    return {t: sum(h) / len(h) for t, h in sorted(hits.items())}

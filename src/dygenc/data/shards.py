@@ -1,0 +1,210 @@
+"""WebDataset shards: one sample per episode, its graphs stored once beside all of its questions.
+
+A split folder holds ``{split}-NNNNNN.tar`` shards and an ``index.json`` written last (its presence
+means the split is complete). A sample has two members, both safe formats:
+
+- ``episode.json``: the episode (frames with nodes and edges, questions with their frame ids);
+- ``lap_pe.npy``: float32 [total nodes over the episode's frames, k], frame after frame.
+
+Shards are read by URL: a local folder, or any location WebDataset or fsspec can open (``s3://``,
+``gs://``, ``https://``, ``pipe:``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+import torch
+
+from dygenc.data.embeddings import laplacian_pe
+from dygenc.data.graphs import DataError, Episode, Question, normalize_times
+from dygenc.io import atomic_dir
+
+SAMPLE_MEMBERS = ("episode.json", "lap_pe.npy")
+INDEX_FILE = "index.json"
+
+
+def write_split(
+    episodes: Iterable[Episode], out: str | Path, split: str, lap_pe_k: int, max_episodes_per_shard: int = 1000
+) -> dict:
+    """Writes one split's shards into ``out`` (replaced atomically) and returns its index."""
+    import webdataset as wds
+
+    stats = {"split": split, "episodes": 0, "questions": 0, "graphs": 0, "nodes": 0, "edges": 0,
+             "lap_pe_k": lap_pe_k, "shards": [], "question_graphs": []}  # fmt: skip
+    pe_by_structure: dict[tuple, np.ndarray] = {}
+
+    def structure_pe(graph) -> np.ndarray:
+        # consecutive frames mostly differ in labels only; the PE depends on structure alone
+        key = (len(graph.nodes), tuple((s, t) for s, t, _ in graph.edges))
+        if key not in pe_by_structure:
+            pe_by_structure[key] = laplacian_pe(graph, lap_pe_k)
+        return pe_by_structure[key]
+
+    with atomic_dir(out) as tmp:
+        writer = None
+        for episode in episodes:
+            if writer is None or stats["episodes"] % max_episodes_per_shard == 0:
+                if writer is not None:
+                    writer.close()
+                name = f"{split}-{len(stats['shards']):06d}.tar"
+                stats["shards"].append(name)
+                # a fixed mtime keeps shards byte-identical across runs (DVC hashes them)
+                writer = wds.TarWriter(str(tmp / name), encoder=False, mtime=0.0)
+            pe = [structure_pe(frame.graph) for frame in episode.frames]
+            buffer = io.BytesIO()
+            np.save(buffer, np.concatenate(pe) if pe else np.zeros((0, lap_pe_k), np.float32), allow_pickle=False)
+            writer.write({
+                "__key__": f"{stats['episodes']:08d}",
+                "episode.json": json.dumps(episode.to_json()).encode("utf-8"),
+                "lap_pe.npy": buffer.getvalue(),
+            })  # fmt: skip
+            stats["episodes"] += 1
+            stats["questions"] += len(episode.questions)
+            stats["graphs"] += len(episode.frames)
+            stats["nodes"] += sum(len(f.graph.nodes) for f in episode.frames)
+            stats["edges"] += sum(len(f.graph.edges) for f in episode.frames)
+            stats["question_graphs"].extend(len(q.frame_ids) for q in episode.questions)
+        if writer is not None:
+            writer.close()
+        (tmp / INDEX_FILE).write_text(json.dumps(stats), encoding="utf-8")
+    return stats
+
+
+def read_index(split_dir: str) -> dict:
+    """The index of a split folder or URL, with a clear error when the split is incomplete."""
+    import fsspec
+
+    url = f"{split_dir.rstrip('/')}/{INDEX_FILE}"
+    try:
+        with fsspec.open(url, "r", encoding="utf-8") as handle:
+            return json.load(handle)
+    except FileNotFoundError:
+        raise DataError(f"{split_dir} holds no {INDEX_FILE}: not a complete shard split (run `dygenc prepare`)") from None
+    except json.JSONDecodeError as err:
+        raise DataError(f"{url}: malformed JSON ({err.msg})") from None
+
+
+def shard_urls(split_dir: str | Path) -> list[str]:
+    split_dir = str(split_dir)
+    return [f"{split_dir.rstrip('/')}/{name}" for name in read_index(split_dir)["shards"]]
+
+
+def _fsspec_opener(url: str, mode: str = "rb", bufsize: int = 8192, **_):
+    import fsspec
+
+    return fsspec.open(url, mode).open()
+
+
+def _register_fsspec_schemes() -> None:
+    """Lets WebDataset stream from any store fsspec can open (s3, gcs, azure, ...)."""
+    schemes = importlib.import_module("webdataset.gopen").gopen_schemes
+    for scheme in ("s3", "gcs", "az", "abfs", "abfss", "oss", "hdfs", "webhdfs"):
+        schemes.setdefault(scheme, _fsspec_opener)
+
+
+def decode_sample(sample: dict) -> tuple[Episode, np.ndarray]:
+    """An episode and its Laplacian PE from raw shard members; nothing but JSON and npy is read."""
+    where = f"{sample.get('__url__', '?')} sample {sample.get('__key__', '?')}"
+    unexpected = sorted(k for k in sample if not k.startswith("__") and k not in SAMPLE_MEMBERS)
+    if unexpected:
+        raise DataError(f"{where}: unexpected members {unexpected}; shards hold only {list(SAMPLE_MEMBERS)}")
+    try:
+        episode = Episode.from_json(json.loads(sample["episode.json"]))
+        pe = np.load(io.BytesIO(sample["lap_pe.npy"]), allow_pickle=False)
+    except (KeyError, ValueError) as err:
+        raise DataError(f"{where}: unreadable sample ({err})") from None
+    total_nodes = sum(len(f.graph.nodes) for f in episode.frames)
+    if pe.shape[0] != total_nodes:
+        raise DataError(f"{where}: lap_pe.npy has {pe.shape[0]} rows for {total_nodes} nodes")
+    return episode, pe.astype(np.float32, copy=False)
+
+
+def _pipeline(split_dir: str, shuffle: int, seed: int):
+    import webdataset as wds
+
+    _register_fsspec_schemes()
+    urls = shard_urls(split_dir)
+    return wds.WebDataset(
+        urls,
+        shardshuffle=len(urls) if shuffle else False,
+        nodesplitter=wds.split_by_node,
+        workersplitter=wds.split_by_worker,
+        empty_check=False,
+        seed=seed,
+    ).map(decode_sample)
+
+
+def iter_episodes(split_dir: str | Path) -> Iterator[tuple[Episode, np.ndarray]]:
+    """Streams (episode, lap_pe) from a split, in shard order."""
+    yield from _pipeline(str(split_dir), shuffle=0, seed=0)
+
+
+@dataclass
+class QuestionSample:
+    """One question with the graphs it reads: what the DataModule batches.
+
+    ``frames`` are the question's kept graphs in time order, ``t_norm`` their normalized times and
+    ``lap_pe`` one [num_nodes, k] array per graph.
+    """
+
+    episode_id: str
+    question: Question
+    frames: list
+    t_norm: list[float]
+    lap_pe: list[np.ndarray]
+
+
+def expand_questions(episode: Episode, pe: np.ndarray) -> Iterator[QuestionSample]:
+    """One :class:`QuestionSample` per question of an episode."""
+    offsets = np.cumsum([0] + [len(f.graph.nodes) for f in episode.frames])
+    per_frame = {f.frame_id: pe[offsets[i] : offsets[i + 1]] for i, f in enumerate(episode.frames)}
+    for question in episode.questions:
+        frames = episode.question_frames(question)
+        yield QuestionSample(
+            episode_id=episode.episode_id,
+            question=question,
+            frames=frames,
+            t_norm=normalize_times([f.t for f in frames]),
+            lap_pe=[per_frame[f.frame_id] for f in frames],
+        )
+
+
+class QuestionStream(torch.utils.data.IterableDataset):
+    """Streams a split's episodes from its shards and expands each into its questions.
+
+    With ``shuffle`` > 0 the shard order and a buffer of that many questions are shuffled, with a
+    seed that changes each epoch (:meth:`set_epoch`).
+    """
+
+    def __init__(self, split_dir: str | Path, shuffle: int = 0, seed: int = 0):
+        super().__init__()
+        self.split_dir = str(split_dir)
+        self.shuffle = shuffle
+        self.seed = seed
+        self.epoch = 0
+        self.num_questions = int(read_index(self.split_dir)["questions"])
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.num_questions
+
+    def __iter__(self) -> Iterator[QuestionSample]:
+        seed = self.seed + self.epoch
+        pipeline = _pipeline(self.split_dir, self.shuffle, seed).compose(_expand_all)
+        if self.shuffle:
+            pipeline = pipeline.shuffle(self.shuffle, initial=self.shuffle, seed=seed)
+        yield from pipeline
+
+
+def _expand_all(source: Iterable[tuple[Episode, np.ndarray]]) -> Iterator[QuestionSample]:
+    for episode, pe in source:
+        yield from expand_questions(episode, pe)

@@ -1,0 +1,65 @@
+import json
+
+import pytest
+
+from conftest import write_star
+from dygenc.cli import main
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    assert main(["sample", str(root / "data"), "--train-questions", "40", "--val-questions", "20"]) == 0
+    assert main(["prepare", "--dataset", "star", "--raw", str(root / "data"), "--out", str(root / "shards"),
+                 "--metrics", str(root / "prepare.json")]) == 0  # fmt: skip
+    assert main(["embed", "--shards", str(root / "shards"), "--out", str(root / "emb"),
+                 "--metrics", str(root / "embed.json")]) == 0  # fmt: skip
+    return root
+
+
+def test_prepare_writes_split_shards_and_stats(pipeline):
+    stats = json.loads((pipeline / "prepare.json").read_text())
+    assert set(stats) == {"train", "val"}
+    assert stats["train"]["questions"] == 40 and stats["val"]["questions"] == 20
+    assert stats["train"]["duplicate_frames"] > 0 and stats["train"]["max_graphs_cap"] == 60
+    assert stats["val"]["max_graphs_cap"] is None
+    assert json.loads((pipeline / "shards" / "stats.json").read_text()) == stats
+
+
+def test_embed_encodes_each_distinct_string_once(pipeline):
+    stats = json.loads((pipeline / "embed.json").read_text())
+    assert stats["encoder_calls"] <= 1 and stats["dim"] == 384
+    assert stats["distinct_texts"] < stats["label_occurrences"]
+    meta = json.loads((pipeline / "emb" / "texts.json").read_text())
+    assert len(meta["texts"]) == stats["distinct_texts"] and "person" in meta["texts"]
+
+
+def test_inspect_prints_every_episode_after_preprocessing(pipeline, capsys):
+    assert main(["inspect", str(pipeline / "shards" / "val"), "--format", "jsonl"]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert sum(len(e["qa"]) for e in lines) == 20
+    episode = lines[0]
+    frame = episode["frames"][0]
+    assert {"frame_id", "t", "t_norm", "nodes", "edges"} <= set(frame)
+    assert frame["t_norm"] == 0.0 and episode["frames"][-1]["t_norm"] == 1.0
+    assert {"id", "label"} == set(frame["nodes"][0]) and {"source", "target", "label"} == set(frame["edges"][0])
+    qa = episode["qa"][0]
+    assert qa["type"] in {"Interaction", "Sequence", "Prediction", "Feasibility"}
+    assert qa["answer"] == qa["answer"].lower() and not qa["answer"].startswith("the ")
+    assert len(qa["choices"]) == 4 and qa["answer"] in qa["choices"]
+
+
+def test_bad_raw_input_exits_non_zero_naming_the_file_and_writes_nothing(tmp_path, capsys):
+    root = write_star(tmp_path / "raw")
+    (root / "STAR_train.json").write_text("[{")
+    out = tmp_path / "shards"
+    assert main(["prepare", "--dataset", "star", "--raw", str(root), "--out", str(out), "--split", "train"]) == 2
+    assert "STAR_train.json: malformed JSON" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob(".shards*"))
+
+
+def test_bad_params_are_refused_with_the_valid_choices(tmp_path, capsys):
+    params = tmp_path / "params.yaml"
+    params.write_text("model:\n  variant: fancy\n")
+    assert main(["--params", str(params), "inspect", str(tmp_path)]) == 2
+    assert "choose one of: dygenc, full_text, zero_shot, question_only" in capsys.readouterr().err

@@ -1,0 +1,72 @@
+import numpy as np
+import pytest
+
+from dygenc.data import embeddings
+from dygenc.data.embeddings import Embedder, LabelTable, laplacian_pe
+from dygenc.data.graphs import Graph
+
+
+class CountingEncoder:
+    """Stands in for the text encoder: records every string it is asked to encode."""
+
+    seen: list = []
+
+    def __init__(self, name, batch_size=256, device="cpu"):
+        self.name, self.dim = name, 8
+
+    def encode(self, texts):
+        CountingEncoder.seen.extend(texts)
+        return np.stack([np.full(8, len(t), dtype=np.float32) for t in texts])
+
+
+def test_each_distinct_string_is_encoded_once_across_runs_and_keyed_by_encoder(tmp_path, monkeypatch):
+    monkeypatch.setattr(embeddings, "TextEncoder", CountingEncoder)
+    CountingEncoder.seen = []
+    first = Embedder("enc-a", tmp_path)
+    out = first.embed(["cup", "person", "cup", "holding"])
+    assert out.shape == (4, 8) and np.array_equal(out[0], out[2])
+    assert sorted(CountingEncoder.seen) == ["cup", "holding", "person"]
+    assert (first.encoder_calls, first.texts_encoded) == (1, 3)
+
+    again = Embedder("enc-a", tmp_path)  # a later run: everything comes from the cache
+    assert np.array_equal(again.embed(["holding", "cup"]), out[[3, 0]])
+    assert again.texts_encoded == 0 and len(CountingEncoder.seen) == 3
+
+    other = Embedder("enc-b", tmp_path)  # another encoder never reuses enc-a's vectors
+    other.embed(["cup"])
+    assert other.texts_encoded == 1
+
+
+def test_packaged_minilm_loads_offline_and_embeds_meaningfully(tmp_path):
+    embedder = Embedder("sentence-transformers/all-MiniLM-L6-v2", tmp_path)
+    cup, glass, door = embedder.embed(["cup", "glass", "door"])
+    assert cup.shape == (384,)
+    assert np.linalg.norm(cup) == pytest.approx(1.0, abs=1e-4)
+    assert float(cup @ glass) > float(cup @ door)
+
+
+def test_label_table_round_trip_and_extend(tmp_path, monkeypatch):
+    monkeypatch.setattr(embeddings, "TextEncoder", CountingEncoder)
+    table = LabelTable("enc-a", ["a", "bb"], np.eye(2, 8, dtype=np.float32))
+    table.save(tmp_path / "table")
+    loaded = LabelTable.load(tmp_path / "table")
+    assert loaded.texts == ["a", "bb"] and loaded.rows(["bb", "a"]) == [1, 0]
+    loaded.extend(Embedder("enc-a", tmp_path / "cache"), ["a", "ccc"])
+    assert loaded.rows(["ccc"]) == [2] and loaded.vectors[2, 0] == 3
+    with pytest.raises(KeyError, match="'zz' has no embedding"):
+        loaded.rows(["zz"])
+
+
+def chain(n):
+    return Graph(tuple(f"n{i}" for i in range(n)), tuple((i, i + 1, "r") for i in range(n - 1)))
+
+
+def test_laplacian_pe_shape_padding_and_orthogonality():
+    pe = laplacian_pe(chain(8), 4)
+    assert pe.shape == (8, 4) and pe.dtype == np.float32
+    assert np.allclose(pe.T @ pe, np.eye(4), atol=1e-5)  # orthonormal eigenvectors
+    small = laplacian_pe(chain(3), 4)
+    assert small.shape == (3, 4)
+    assert np.abs(small[:, :2]).sum() > 0 and not small[:, 2:].any()  # zero-padded beyond n - 1
+    assert not laplacian_pe(chain(1), 4).any()
+    assert not laplacian_pe(Graph(("a", "b"), ()), 4).any()  # no edges: nothing to encode

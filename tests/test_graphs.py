@@ -1,0 +1,94 @@
+import pytest
+
+from dygenc.data.graphs import (
+    DataError,
+    DropCounts,
+    Frame,
+    Graph,
+    GraphBuilder,
+    Question,
+    assemble_episode,
+    normalize_answer,
+    normalize_times,
+    select_frames,
+    textualize,
+)
+
+
+def graph(edges, nodes=("person", "cup")):
+    builder = GraphBuilder()
+    for i, label in enumerate(nodes):
+        builder.add_node(f"n{i}", label)
+    for s, t, label in edges:
+        builder.add_edge(f"n{s}", f"n{t}", label)
+    return builder.build()
+
+
+def test_builder_joins_labels_of_one_pair_in_arrival_order():
+    g = graph([(0, 1, "holding"), (0, 1, "touching"), (0, 1, "holding")])
+    assert g.edges == ((0, 1, "holding, touching"),)
+
+
+def test_builder_orders_nodes_by_key_so_listing_order_does_not_matter():
+    a, b = GraphBuilder(), GraphBuilder()
+    for key, label in [("o10", "table"), ("o2", "cup"), ("o1", "person")]:
+        a.add_node(key, label)
+    for key, label in [("o1", "person"), ("o10", "table"), ("o2", "cup")]:
+        b.add_node(key, label)
+    a.add_edge("o1", "o2", "holding")
+    b.add_edge("o1", "o2", "holding")
+    assert a.build() == b.build()
+    assert a.build().nodes == ("person", "cup", "table")  # o1 < o2 < o10 numerically
+
+
+def test_builder_rejects_edges_to_unknown_nodes_and_relabelled_nodes():
+    builder = GraphBuilder()
+    builder.add_node("a", "person")
+    with pytest.raises(DataError, match="unknown node 'b'"):
+        builder.add_edge("a", "b", "holding")
+    with pytest.raises(DataError, match="two labels"):
+        builder.add_node("a", "cup")
+
+
+def test_select_frames_drops_empty_and_consecutive_duplicates_but_keeps_times():
+    g1, g2 = graph([(0, 1, "holding")]), graph([(0, 1, "touching")])
+    empty = Graph((), ())
+    frames = [Frame("1", 1, g1), Frame("2", 2, g1), Frame("3", 3, empty), Frame("5", 5, g1),
+              Frame("8", 8, g2), Frame("9", 9, g1)]  # fmt: skip
+    counts = DropCounts()
+    kept = select_frames(frames, counts)
+    # the empty frame between two equal graphs is dropped, which makes frame 5 a duplicate too
+    assert [f.frame_id for f in kept] == ["1", "8", "9"]
+    assert [f.t for f in kept] == [1, 8, 9]
+    assert (counts.frames_seen, counts.empty_frames, counts.duplicate_frames) == (6, 1, 2)
+
+
+def test_normalize_times_maps_first_to_zero_last_to_one_and_single_to_zero():
+    assert normalize_times([327, 337, 427]) == pytest.approx([0.0, 0.1, 1.0])
+    assert normalize_times([5]) == [0.0]
+    assert normalize_times([]) == []
+
+
+def test_assemble_episode_selects_per_question_and_caps():
+    g = [graph([(0, 1, f"r{i}")]) for i in range(4)]
+    frames = [Frame(str(i), i, g[i]) for i in range(4)]
+    q_all = Question("a", "all frames?")
+    q_two = Question("b", "two frames?", frame_ids=["1", "3"])
+    counts = DropCounts()
+    episode = assemble_episode("e", frames, [q_all, q_two], counts, max_graphs=3)
+    assert [q.question_id for q in episode.questions] == ["b"]  # q_all has 4 > 3 graphs
+    assert counts.questions_over_cap == 1
+    assert [f.frame_id for f in episode.frames] == ["1", "3"]  # only frames some question uses
+    with pytest.raises(DataError, match="does not hold"):
+        assemble_episode("e", frames, [Question("c", "?", frame_ids=["7"])], DropCounts())
+
+
+def test_normalize_answer():
+    assert normalize_answer("The closet/cabinet.") == "closet/cabinet"
+    assert normalize_answer("Put down the Book!") == "put down book"
+    assert normalize_answer("theater") == "theater"
+
+
+def test_textualize_uses_the_authors_format():
+    text = textualize(graph([(0, 1, "holding")]), 3)
+    assert text == "Start of graph 3\nNodes:\n0: person, 1: cup\nEdges:\n0 holding 1\nEnd of graph 3"

@@ -1,0 +1,122 @@
+import json
+import re
+import statistics
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from dygenc.data.graphs import DropCounts, normalize_answer
+from dygenc.data.sample import VERB_FORMS, VERBS, answer_prior_accuracy, write_sample
+from dygenc.data.star import read_star
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def sample_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sample") / "data"
+    write_sample(out, seed=11, split_sizes={"train": 400, "val": 200})
+    return out
+
+
+def test_generator_is_deterministic(tmp_path):
+    for name in ("a", "b"):
+        write_sample(tmp_path / name, seed=3, split_sizes={"train": 40, "val": 12})
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    assert len(files) == 7
+    for rel in files:
+        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+
+
+def test_sample_has_star_layout_types_and_four_choices(sample_dir):
+    records = json.loads((sample_dir / "STAR_train.json").read_text())
+    assert len(records) == 400
+    assert Counter(r["question_id"].split("_")[0] for r in records) == {
+        "Interaction": 100, "Sequence": 100, "Prediction": 100, "Feasibility": 100}  # fmt: skip
+    for r in records:
+        choices = [c["choice"] for c in r["choices"]]
+        assert len(choices) == 4 == len(set(choices)) and r["answer"] in choices
+        assert re.fullmatch(r"(Interaction|Sequence|Prediction|Feasibility)_T\d_\d+", r["question_id"])
+        keys = list(r["situations"])
+        assert all(len(k) == 6 and k.isdigit() for k in keys)
+    assert any(list(r["situations"]) != sorted(r["situations"], key=int) for r in records)  # unsorted, as STAR
+
+
+def action_sequence(frames):
+    """(verb, object) of each action in time order, read off the graphs' person -> object verb edges."""
+    sequence, previous = [], set()
+    for frame in frames:
+        g = frame.graph
+        current = {(label, g.nodes[t]) for s, t, labels in g.edges if g.nodes[s] == "person"
+                   for label in labels.split(", ") if label in VERBS}  # fmt: skip
+        sequence += sorted(current - previous)
+        previous = current
+    return sequence
+
+
+def test_answers_follow_from_the_graphs(sample_dir):
+    participle = {forms[2]: verb for verb, forms in VERB_FORMS.items()}
+    past = {forms[1]: verb for verb, forms in VERB_FORMS.items()}
+    checked = Counter()
+    for episode in read_star(sample_dir, "train", DropCounts()):
+        for q in episode.questions:
+            actions = action_sequence(episode.question_frames(q))
+            template = q.question_id.rsplit("_", 1)[0]
+            if template == "Interaction_T1":
+                verb = participle[re.match(r"Which object was (.+) by the person\?", q.question).group(1)]
+                assert {o for v, o in actions if v == verb} == {q.answer}
+            elif template in ("Sequence_T3", "Sequence_T4"):
+                m = re.match(r"What happened (after|before) the person (.+) the (.+)\?", q.question)
+                named = (past[m.group(2)], m.group(3))
+                i = actions.index(named)
+                v, o = actions[i + 1] if m.group(1) == "after" else actions[i - 1]
+                assert q.answer == normalize_answer(f"{VERB_FORMS[v][1]} the {o}")
+            elif template == "Prediction_T2":
+                # the routine: what followed the last action when it happened before
+                last = actions[-1]
+                earlier = [i for i, a in enumerate(actions[:-1]) if a == last]
+                assert earlier and actions[earlier[-1] + 1][1] == q.answer
+            else:
+                continue
+            checked[template] += 1
+    assert min(checked.values()) >= 10, checked
+
+
+def test_question_only_prior_is_near_chance():
+    records = {}
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        write_sample(tmp, seed=7, split_sizes={"train": 2000, "val": 400})
+        for split in ("train", "val"):
+            records[split] = json.loads((Path(tmp) / f"STAR_{split}.json").read_text())
+    prior = answer_prior_accuracy(records["train"], records["val"])
+    assert set(prior) == {"Interaction", "Sequence", "Prediction", "Feasibility"}
+    assert max(prior.values()) <= 0.25, prior  # four choices: chance is 0.25
+
+
+def test_episode_lengths_and_repeats_look_like_star(sample_dir):
+    records = json.loads((sample_dir / "STAR_train.json").read_text())
+    lengths = list({r["video_id"]: len(r["situations"]) for r in records}.values())
+    p5, median, p95 = np.percentile(lengths, [5, 50, 95])
+    assert 14 <= median <= 26 and 5 <= p5 <= 10 and 35 <= p95 <= 60, (p5, median, p95)
+    counts = DropCounts()
+    list(read_star(sample_dir, "train", counts))
+    assert 0.2 < counts.duplicate_frames / counts.frames_seen < 0.7
+
+
+def test_data_dvc_records_exactly_what_the_generator_writes(tmp_path):
+    from dvc_data.hashfile.build import build
+    from dvc_data.hashfile.db import HashFileDB
+    from dvc_objects.fs.local import LocalFileSystem
+
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())["sample"]
+    write_sample(tmp_path / "data", params["seed"], {"train": params["train_questions"], "val": params["val_questions"]})
+    fs = LocalFileSystem()
+    _, meta, obj = build(HashFileDB(fs, str(tmp_path / "odb")), str(tmp_path / "data"), fs, "md5", dry_run=True)
+    (recorded,) = yaml.safe_load((ROOT / "data.dvc").read_text())["outs"]
+    assert recorded["path"] == "data"
+    assert (obj.hash_info.value, meta.size, meta.nfiles) == (recorded["md5"], recorded["size"], recorded["nfiles"])
