@@ -25,3 +25,86 @@ stages:
     metrics:
       - metrics/embed.json:
           cache: false
+
+  align:
+    cmd: dygenc align --shards artifacts/shards --embeddings artifacts/embeddings --out artifacts/align --metrics metrics/align.json
+    deps:
+      - artifacts/shards
+      - artifacts/embeddings
+      - src/dygenc/model
+      - src/dygenc/training.py
+      - src/dygenc/fit.py
+    params:
+      - align
+      - model
+      - train.seed
+    outs:
+      - artifacts/align
+    metrics:
+      - metrics/align.json:
+          cache: false
+
+  train:
+    cmd: dygenc train --shards artifacts/shards --embeddings artifacts/embeddings --align artifacts/align --out artifacts/model --metrics metrics/train.json
+    deps:
+      - artifacts/shards
+      - artifacts/embeddings
+      - artifacts/align
+      - src/dygenc/model
+      - src/dygenc/training.py
+      - src/dygenc/fit.py
+    params:
+      - model
+      - train
+    outs:
+      - artifacts/model
+    metrics:
+      - metrics/train.json:
+          cache: false
+
+  evaluate:
+    cmd: dygenc evaluate --model artifacts/model --shards artifacts/shards --embeddings artifacts/embeddings --out artifacts/eval --metrics metrics/eval.json --plots plots
+    deps:
+      - artifacts/model
+      - artifacts/shards
+      - artifacts/embeddings
+      - src/dygenc/evaluation
+      - src/dygenc/retrieval.py
+    params:
+      - evaluate
+      - retrieval
+    outs:
+      - artifacts/eval
+    metrics:
+      - metrics/eval.json:
+          cache: false
+    plots:
+      - plots/accuracy_by_type.json:
+          cache: false
+          x: type
+          y: accuracy
+          template: bar_horizontal
+      - plots/train_loss.csv:
+          cache: false
+          x: step
+          y: loss
+      - plots/val_loss.csv:
+          cache: false
+          x: step
+          y: loss
+      - plots/val_accuracy.csv:
+          cache: false
+          x: step
+          y: accuracy_subset
+
+  register:
+    cmd: dygenc register --model artifacts/model --eval-metrics metrics/eval.json --out metrics/register.json
+    deps:
+      - artifacts/model
+      - metrics/eval.json
+      - src/dygenc/registry.py
+    params:
+      - mlflow
+    metrics:
+      - metrics/register.json:
+          cache: false

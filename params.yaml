@@ -19,3 +19,84 @@ embed:
   encoder: sentence-transformers/all-MiniLM-L6-v2   # packaged offline; any sentence-transformers / HF id or path
   batch_size: 256
   cache_dir: null       # (encoder, text) cache; default $DYGENC_CACHE_DIR or ~/.cache/dygenc
+
+model:
+  variant: dygenc               # dygenc | full_text | zero_shot | question_only
+  llm: HuggingFaceTB/SmolLM2-135M-Instruct   # the packaged GGUF for this id; any HF causal-LM id or path
+  temporal_encoding: rope       # none | rope | ape | te
+  sequence_encoder: true        # Q-Former on; off: all m graph tokens go to the LLM
+  num_query_tokens: 1
+  graph_dim: 384
+  max_graphs: 256               # longest graph sequence accepted at load time
+  system_prompt: Answer the question about the scene in a few words.
+  attn_implementation: auto     # auto: eager on CPU, sdpa on GPU
+  gnn:
+    layers: 3
+    heads: 4
+    hidden_dim: 384
+    dropout: 0.1
+    norm: batch                 # batch (paper) | layer | none
+    reverse_edges: false        # also pass messages object -> person
+    pooling: mean               # mean (paper) | attention
+  qformer:
+    layers: 2
+    heads: 4
+    ffn_mult: 4
+    dropout: 0.1
+    question_aware: true        # add the question's embedding to the queries (false: the paper)
+  lora:
+    r: 8
+    alpha: 16
+    dropout: 0.05
+    target_modules: [q_proj, v_proj]
+
+align:                          # stage 1: graph path alone against answer embeddings (false: the paper)
+  enabled: true
+  epochs: 8
+  batch_size: 32
+  lr: 0.0005
+  weight_decay: 0.05
+  temperature: 0.07
+
+train:
+  epochs: 2
+  batch_size: 32
+  micro_batch_size: 32
+  lr: 0.0002                    # LoRA and the graph special tokens (paper: 2e-5 on 60k questions)
+  graph_lr: 0.0001              # graph path and projector
+  weight_decay: 0.05
+  betas: [0.9, 0.95]
+  warmup_epochs: 1.0
+  grad_clip: 0.1
+  patience: 2
+  precision: auto               # bf16-mixed where the CPU/GPU supports it
+  seed: 0
+  shuffle_buffer: 2000
+  val_accuracy_questions: 64
+  num_workers: 0
+  accelerator: auto
+  devices: auto
+  strategy: auto
+
+evaluate:
+  split: val
+  batch_size: 32
+  max_new_tokens: 20
+  shuffle_seed: 0
+  compare_retrieval: true       # also report accuracy with PCST subgraph retrieval
+  text_metrics: true            # BLEU, METEOR and BERTScore (local evaluate modules)
+  bertscore_model: sentence-transformers/all-MiniLM-L6-v2
+
+retrieval:
+  enabled: false
+  topk: 3
+  topk_e: 5
+  cost_e: 0.5
+
+mlflow:
+  tracking_uri: sqlite:///mlflow.db
+  experiment: dygenc
+  registered_model: dygenc
+  champion_alias: champion
+  run_name: null
+  tags: {}

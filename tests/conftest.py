@@ -66,3 +66,49 @@ def write_star(root: Path, records=None, split="train") -> Path:
 @pytest.fixture
 def star_dir(tmp_path):
     return write_star(tmp_path / "star")
+
+
+@pytest.fixture(scope="session")
+def prepared(tmp_path_factory):
+    """A small embedded sample, prepared and embedded: {"root", "shards", "embeddings"}."""
+    from dygenc.cli import main
+
+    root = tmp_path_factory.mktemp("prepared")
+    assert main(["sample", str(root / "data"), "--train-questions", "48", "--val-questions", "24"]) == 0
+    assert main(["prepare", "--dataset", "star", "--raw", str(root / "data"), "--out", str(root / "shards")]) == 0
+    assert main(["embed", "--shards", str(root / "shards"), "--out", str(root / "embeddings")]) == 0
+    return {"root": root, "shards": root / "shards", "embeddings": root / "embeddings"}
+
+
+@pytest.fixture(scope="session")
+def tiny_llm_dir(tmp_path_factory):
+    """A randomly initialized 2-layer Llama with SmolLM2's tokenizer, saved like any HF checkpoint."""
+    import torch
+    from transformers import AutoTokenizer, LlamaConfig, LlamaForCausalLM
+
+    from dygenc.model.llm import packaged_gguf
+
+    gguf = packaged_gguf()
+    tokenizer = AutoTokenizer.from_pretrained(gguf.parent, gguf_file=gguf.name)
+    torch.manual_seed(0)
+    config = LlamaConfig(vocab_size=len(tokenizer), hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+                         num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=512,
+                         bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
+                         tie_word_embeddings=True)  # fmt: skip
+    out = tmp_path_factory.mktemp("tiny-llm")
+    LlamaForCausalLM(config).save_pretrained(out)
+    tokenizer.save_pretrained(out)
+    return out
+
+
+@pytest.fixture
+def tiny_params(tiny_llm_dir):
+    """Model params sized for tests, on the tiny LLM."""
+    from dygenc.params import from_dict
+
+    return from_dict({
+        "model": {"llm": str(tiny_llm_dir), "graph_dim": 32, "num_query_tokens": 2,
+                  "gnn": {"layers": 2, "heads": 2, "hidden_dim": 32},
+                  "qformer": {"heads": 2, "ffn_mult": 2, "question_aware": True}},
+        "train": {"precision": "32-true"},
+    })  # fmt: skip

@@ -71,6 +71,65 @@ def _inspect(args, params) -> None:
             print(json.dumps(episode_record(episode)))
 
 
+def _align(args, params) -> None:
+    from dygenc.fit import align_stage
+
+    result = align_stage(params, args.shards, args.embeddings, args.out, args.metrics)
+    if result["enabled"]:
+        print(f"align: graph path pre-trained for {result['epochs']} epochs in {result['seconds']} s; "
+              f"validation multiple-choice accuracy {result['val_accuracy']:.3f}")  # fmt: skip
+    else:
+        print("align: disabled (align.enabled=false); the train stage starts from fresh graph modules")
+
+
+def _train(args, params) -> None:
+    from dygenc.fit import train_stage
+
+    result = train_stage(params, args.shards, args.embeddings, args.out, args.align, args.checkpoints, args.metrics)
+    print(f"train: {result['variant']} trained {result['epochs']} epochs in {result['train_seconds']} s, best "
+          f"validation loss {result['best_val_loss']}; model in {args.out}, MLflow run {result['run_id']}")  # fmt: skip
+
+
+def _evaluate(args, params) -> None:
+    from dygenc.evaluation.stage import evaluate_stage
+
+    evaluate_stage(params, args.model, args.shards, args.embeddings, args.out, args.metrics, args.plots)
+
+
+def _register(args, params) -> None:
+    from dygenc.registry import register
+    from dygenc.io import write_json
+
+    decision = register(params, args.model, args.eval_metrics)
+    if args.out:
+        write_json(args.out, decision)
+
+
+def _answer(args, params) -> None:
+    from dygenc.data.episodes import iter_episode_lines
+    from dygenc.registry import load_registered
+
+    model = load_registered(args.model, params)
+    for obj, where in iter_episode_lines(args.episode):
+        record = {"episode": obj, **({"question": args.question} if args.question else {})}
+        for answer in model.predict([record], params={"retrieval": args.retrieval}):
+            if args.format == "jsonl":
+                print(json.dumps(answer))
+            else:
+                print(f"[{answer['episode_id']}] {answer['question']}\n  -> {answer['answer']}")
+
+
+def _serve(args, params) -> None:
+    import os
+
+    from dygenc.tracking import tracking_uri
+
+    os.environ.setdefault("MLFLOW_TRACKING_URI", tracking_uri(params.mlflow))
+    command = ["mlflow", "models", "serve", "-m", args.model, "--env-manager", "local", "-h", args.host, "-p", str(args.port)]
+    print("serve:", " ".join(command), flush=True)
+    os.execvp(command[0], command)
+
+
 def episode_record(episode) -> dict:
     """An episode in the SPEC's episode format, with ``frame_id`` and ``t_norm`` on every frame."""
     t_norm = normalize_times([f.t for f in episode.frames])
@@ -123,6 +182,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", help="embedding cache folder")
     p.add_argument("--metrics", type=Path)
     p.set_defaults(run=_embed)
+
+    p = sub.add_parser("align", help="stage 1: pre-train the graph path against answer embeddings")
+    p.add_argument("--shards", required=True)
+    p.add_argument("--embeddings", required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--metrics", type=Path)
+    p.set_defaults(run=_align)
+
+    p = sub.add_parser("train", help="stage 2: train DyGEnc (or a baseline) and export the best model")
+    p.add_argument("--shards", required=True)
+    p.add_argument("--embeddings", required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--align", type=Path, help="output of `dygenc align` to start the graph path from")
+    p.add_argument("--checkpoints", type=Path, default=Path("checkpoints/train"), help="resumable checkpoints")
+    p.add_argument("--metrics", type=Path)
+    p.set_defaults(run=_train)
+
+    p = sub.add_parser("evaluate", help="accuracy tables, shuffled-graph counterfactual, retrieval, text metrics")
+    p.add_argument("--model", required=True, help="trained model folder (output of `dygenc train`)")
+    p.add_argument("--shards", required=True)
+    p.add_argument("--embeddings", required=True)
+    p.add_argument("--out", required=True, help="folder for the predictions")
+    p.add_argument("--metrics", required=True, help="metrics JSON (for `dvc metrics show`)")
+    p.add_argument("--plots", help="folder for DVC plot data")
+    p.set_defaults(run=_evaluate)
+
+    p = sub.add_parser("register", help="log the model to MLflow, register it, promote it if it beats the champion")
+    p.add_argument("--model", required=True)
+    p.add_argument("--eval-metrics", required=True, help="metrics JSON written by `dygenc evaluate`")
+    p.add_argument("--out", type=Path, help="write the decision as JSON")
+    p.set_defaults(run=_register)
+
+    p = sub.add_parser("answer", help="answer questions about episodes with a registered or saved model")
+    p.add_argument("--model", default="models:/dygenc@champion", help="models:/NAME@ALIAS, models:/NAME/VERSION, runs:/... or a folder")
+    p.add_argument("--episode", type=Path, required=True, help="episode JSONL file (one episode per line)")
+    p.add_argument("--question", help="question to ask about every episode (default: each episode's qa)")
+    p.add_argument("--retrieval", action=argparse.BooleanOptionalAction, default=None, help="PCST subgraph retrieval")
+    p.add_argument("--format", choices=("text", "jsonl"), default="text")
+    p.set_defaults(run=_answer)
+
+    p = sub.add_parser("serve", help="serve a registered model over HTTP (mlflow models serve, local env)")
+    p.add_argument("--model", default="models:/dygenc@champion")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=5001)
+    p.set_defaults(run=_serve)
 
     p = sub.add_parser("inspect", help="print every episode of a shard folder after preprocessing")
     p.add_argument("shard_dir", type=Path, help="a split folder, or the folder holding the splits")

@@ -21,6 +21,7 @@ GNN_NORMS = ("batch", "layer", "none")
 POOLINGS = ("mean", "attention")
 DATASETS = ("star", "agqa", "episodes")
 PRECISIONS = ("auto", "32-true", "bf16-mixed", "16-mixed")
+ATTENTION = ("auto", "eager", "sdpa", "flash_attention_2")
 
 
 class ParamsError(ValueError):
@@ -90,6 +91,7 @@ class ModelParams:
     graph_dim: int = 384
     max_graphs: int = 256  # longest graph sequence the model accepts
     system_prompt: str = "Answer the question about the scene in a few words."
+    attn_implementation: str = "auto"  # auto: eager on CPU (faster for short prompts), sdpa on GPU
     gnn: GNNParams = field(default_factory=GNNParams)
     qformer: QFormerParams = field(default_factory=QFormerParams)
     lora: LoRAParams = field(default_factory=LoRAParams)
@@ -152,6 +154,7 @@ class EvaluateParams:
     max_new_tokens: int = 20
     shuffle_seed: int = 0
     compare_retrieval: bool = True
+    text_metrics: bool = True  # BLEU, METEOR, BERTScore of the generated answers
     bertscore_model: str = "sentence-transformers/all-MiniLM-L6-v2"
 
 
@@ -183,6 +186,7 @@ class Params:
         _choice("model.temporal_encoding", self.model.temporal_encoding, TEMPORAL_ENCODINGS)
         _choice("model.gnn.norm", self.model.gnn.norm, GNN_NORMS)
         _choice("model.gnn.pooling", self.model.gnn.pooling, POOLINGS)
+        _choice("model.attn_implementation", self.model.attn_implementation, ATTENTION)
         _choice("train.precision", self.train.precision, PRECISIONS)
         m = self.model
         if not m.uses_graph_encoder:
@@ -227,7 +231,7 @@ def _convert(value: Any, annotation: Any, name: str) -> Any:
     if dataclasses.is_dataclass(annotation):
         if not isinstance(value, dict):
             raise ParamsError(f"{name} must be a mapping, got {value!r}")
-        return _build(annotation, value, name)
+        return build_section(annotation, value, name)
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
     if origin in (typing.Union, types.UnionType):
@@ -269,7 +273,8 @@ def _convert(value: Any, annotation: Any, name: str) -> Any:
     return value
 
 
-def _build(cls: type, values: dict, prefix: str) -> Any:
+def build_section(cls: type, values: dict, prefix: str) -> Any:
+    """One (possibly nested) params dataclass from a mapping, with unknown keys and bad types refused."""
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - set(fields))
     if unknown:
@@ -286,7 +291,7 @@ def _build(cls: type, values: dict, prefix: str) -> Any:
 
 
 def from_dict(values: dict | None) -> Params:
-    return _build(Params, values or {}, "").validate()
+    return build_section(Params, values or {}, "").validate()
 
 
 def load_params(path: str | Path = "params.yaml") -> Params:

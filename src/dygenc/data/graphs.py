@@ -285,6 +285,14 @@ def normalize_answer(text: str) -> str:
     return " ".join(words)
 
 
+def answer_matches(prediction: str, answer: str | None) -> bool:
+    """The benchmarks' accuracy rule: the normalized answer occurs in the normalized prediction,
+    as whole words ("door" does not match "doorway")."""
+    if not answer:
+        return False
+    return f" {normalize_answer(answer)} " in f" {normalize_answer(prediction)} "
+
+
 def textualize(graph: Graph, t: int | float | str) -> str:
     """The authors' text form of one graph, used by the full-text baselines and compression counts."""
     nodes = ", ".join(f"{i}: {label}" for i, label in enumerate(graph.nodes))

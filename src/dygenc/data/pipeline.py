@@ -89,11 +89,13 @@ def embed(shards: str | Path, out: str | Path, params: EmbedParams, log: Callabl
     """Embeds every distinct label, question, answer and choice of every split once (through the
     cache) and writes the :class:`LabelTable` the model reads."""
     occurrences = 0
+    labels_seen: set[str] = set()
     texts: dict[str, None] = {}
     for split_dir in split_dirs(shards):
         for episode, _ in iter_episodes(split_dir):
             labels, questions = episode_texts(episode)
             occurrences += len(labels)
+            labels_seen.update(labels)
             texts.update(dict.fromkeys(labels))
             texts.update(dict.fromkeys(questions))
     ordered = sorted(texts)
@@ -103,6 +105,7 @@ def embed(shards: str | Path, out: str | Path, params: EmbedParams, log: Callabl
         "encoder": params.encoder,
         "distinct_texts": len(ordered),
         "label_occurrences": occurrences,
+        "distinct_labels": len(labels_seen),
         "encoder_calls": embedder.encoder_calls,
         "texts_encoded": embedder.texts_encoded,
         "cache_hits": len(ordered) - embedder.texts_encoded,
@@ -110,7 +113,8 @@ def embed(shards: str | Path, out: str | Path, params: EmbedParams, log: Callabl
     }
     LabelTable(params.encoder, ordered, vectors).save(out)
     log(
-        f"embed: {stats['distinct_texts']} distinct strings for {occurrences} label occurrences; "
+        f"embed: {len(labels_seen)} distinct labels for {occurrences} label occurrences, "
+        f"{stats['distinct_texts']} distinct strings with questions and answers; "
         f"encoded {stats['texts_encoded']} in {stats['encoder_calls']} encoder calls, {stats['cache_hits']} from the cache"
     )
     return stats

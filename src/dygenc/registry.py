@@ -1,0 +1,175 @@
+"""The MLflow model: a pyfunc that answers questions about episodes, its registration, and champion
+promotion.
+
+The logged model holds the trained weights and config (``dygenc.model.checkpoint``) and this
+package's code; the frozen LLM and the text encoder are referenced by id and loaded where the model
+runs (the packaged SmolLM2 and MiniLM need no network).
+
+Input (pyfunc ``predict`` and ``mlflow models serve``): records with ``episode`` (an episode object in
+the episode JSONL format, or its JSON text) and optionally ``question``; without ``question`` every
+question of the episode's ``qa`` is answered. Output: one record per question with ``episode_id``,
+``question`` and ``answer``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import mlflow
+from mlflow.exceptions import MlflowException
+from mlflow.models.signature import ModelSignature
+from mlflow.types.schema import ParamSchema, ParamSpec
+from mlflow.protos.databricks_pb2 import INVALID_PARAMETER_VALUE
+from mlflow.tracking import MlflowClient
+
+from dygenc.data.graphs import DataError
+from dygenc.io import load_json
+from dygenc.params import Params
+from dygenc.tracking import tracking_uri
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def _records(model_input: Any) -> list[dict]:
+    """Accepts a DataFrame, a dict or a list of dicts (what serving and callers send)."""
+    if hasattr(model_input, "to_dict"):
+        return model_input.to_dict(orient="records")
+    if isinstance(model_input, dict):
+        return [model_input]
+    if isinstance(model_input, list):
+        return list(model_input)
+    raise MlflowException(f"expected episode records, got {type(model_input).__name__}", INVALID_PARAMETER_VALUE)
+
+
+class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
+    """Episode + question -> answer, embedding labels never seen in training on the fly."""
+
+    def load_context(self, context) -> None:
+        from dygenc.inference import Answerer
+
+        self.answerer = Answerer.from_dir(context.artifacts["model"])
+
+    def predict(self, context, model_input, params: dict | None = None) -> list[dict]:
+        out = []
+        for i, record in enumerate(_records(model_input)):
+            episode = record.get("episode") if isinstance(record, dict) else None
+            if isinstance(episode, str):
+                try:
+                    episode = json.loads(episode)
+                except json.JSONDecodeError as err:
+                    raise MlflowException(f"record {i}: 'episode' is not valid JSON ({err.msg})", INVALID_PARAMETER_VALUE)
+            if episode is None:
+                raise MlflowException(f"record {i}: missing field 'episode'", INVALID_PARAMETER_VALUE)
+            question = record.get("question") if isinstance(record.get("question"), str) else None
+            try:
+                out += self.answerer.answer(episode, [question] if question else None, where=f"record {i}",
+                                            retrieval=(params or {}).get("retrieval"))  # fmt: skip
+            except DataError as err:
+                raise MlflowException(str(err), INVALID_PARAMETER_VALUE) from None
+        return out
+
+
+def log_pyfunc(model_dir: str | Path, run_id: str, params: Params) -> str:
+    """Logs the trained model to the run as an MLflow pyfunc model; returns its model URI."""
+    mlflow.set_tracking_uri(tracking_uri(params.mlflow))
+    # Episodes are nested and vary in shape: no input schema, only the call's parameters.
+    signature = ModelSignature(inputs=None, outputs=None, params=ParamSchema([ParamSpec("retrieval", "boolean", False)]))
+    with mlflow.start_run(run_id=run_id):
+        info = mlflow.pyfunc.log_model(
+            name="dygenc",
+            python_model=DyGEncPyfunc(),
+            artifacts={"model": str(model_dir)},
+            code_paths=[str(PACKAGE_DIR)],
+            pip_requirements=_requirements(),
+            signature=signature,
+        )
+    return info.model_uri
+
+
+def load_registered(uri: str, params: Params):
+    """A model to ``predict`` with: a saved model folder, or any MLflow model URI
+    (``models:/dygenc@champion``, ``models:/dygenc/3``, ``runs:/<id>/dygenc``)."""
+    if Path(uri).is_dir():
+        model = DyGEncPyfunc()
+        model.load_context(type("Context", (), {"artifacts": {"model": uri}})())
+        return _Local(model)
+    mlflow.set_tracking_uri(tracking_uri(params.mlflow))
+    try:
+        return mlflow.pyfunc.load_model(uri)
+    except MlflowException as err:
+        raise DataError(f"cannot load model {uri!r} from {tracking_uri(params.mlflow)}: {err.message}") from None
+
+
+class _Local:
+    """Gives a model folder the same ``predict(data, params=...)`` call as an MLflow pyfunc."""
+
+    def __init__(self, model: DyGEncPyfunc):
+        self.model = model
+
+    def predict(self, data, params: dict | None = None):
+        return self.model.predict(None, data, params)
+
+
+def _requirements() -> list[str]:
+    from importlib.metadata import requires
+
+    return [r for r in (requires("dygenc") or []) if "extra ==" not in r]
+
+
+def _version_accuracy(client: MlflowClient, name: str, version) -> float | None:
+    value = version.tags.get("eval.accuracy")
+    return float(value) if value is not None else None
+
+
+def register(params: Params, model_dir: str, eval_metrics: str, log=print) -> dict:
+    """Logs and registers the model, and moves the champion alias to it only when its accuracy beats
+    the champion's on the same split (and data). The decision and both numbers are printed and logged."""
+    cfg = params.mlflow
+    result = load_json(eval_metrics)
+    run_id = result.get("mlflow_run_id")
+    if not run_id:
+        raise DataError(f"{eval_metrics} names no MLflow run: run `dygenc train` and `dygenc evaluate` first")
+    client = MlflowClient(tracking_uri(cfg))
+    uri = log_pyfunc(model_dir, run_id, params)
+    version = mlflow.register_model(uri, cfg.registered_model, tags={
+        "eval.accuracy": str(result["accuracy"]), "eval.split": result["split"],
+        "eval.accuracy_shuffled_graphs": str(result.get("accuracy_shuffled_graphs")),
+        "variant": result.get("variant", ""), "data": _data_key(client, run_id),
+    })  # fmt: skip
+    new_acc = float(result["accuracy"])
+    try:
+        champion = client.get_model_version_by_alias(cfg.registered_model, cfg.champion_alias)
+    except MlflowException:
+        champion = None
+    if champion is None:
+        promote, reason, old_acc = True, "no champion yet", None
+    else:
+        old_acc = _version_accuracy(client, cfg.registered_model, champion)
+        comparable = champion.tags.get("eval.split") == result["split"] and champion.tags.get("data") == version.tags.get("data")
+        if not comparable or old_acc is None:
+            promote, reason = False, (
+                f"champion v{champion.version} was evaluated on another split or data; not comparable, kept"
+            )
+        elif new_acc > old_acc:
+            promote, reason = True, f"accuracy {new_acc:.4f} beats champion v{champion.version}'s {old_acc:.4f}"
+        else:
+            promote, reason = False, f"accuracy {new_acc:.4f} does not beat champion v{champion.version}'s {old_acc:.4f}"
+    if promote:
+        client.set_registered_model_alias(cfg.registered_model, cfg.champion_alias, version.version)
+    decision = {
+        "registered_model": cfg.registered_model, "version": int(version.version), "promoted": promote,
+        "reason": reason, "accuracy": new_acc, "champion_accuracy_before": old_acc,
+        "champion_version_before": int(champion.version) if champion else None, "model_uri": uri,
+    }  # fmt: skip
+    client.set_tag(run_id, "registry.decision", reason)
+    client.set_tag(run_id, "registry.version", str(version.version))
+    client.log_metric(run_id, "registry/promoted", float(promote))
+    log(f"register: {cfg.registered_model} v{version.version} — {'promoted to @' + cfg.champion_alias if promote else 'not promoted'}: {reason}")
+    return decision
+
+
+def _data_key(client: MlflowClient, run_id: str) -> str:
+    tags = client.get_run(run_id).data.tags
+    return tags.get("dvc.artifacts/shards.md5") or tags.get("dvc.data.md5") or ""
