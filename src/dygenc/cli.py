@@ -130,6 +130,21 @@ def _serve(args, params) -> None:
     os.execvp(command[0], command)
 
 
+def _grid(args, params) -> None:
+    import yaml
+
+    from dygenc.ablation import run_grid, write_table
+
+    if args.action == "run":
+        extra = {}
+        for item in args.set or []:
+            key, _, value = item.partition("=")
+            extra[key] = yaml.safe_load(value)
+        run_grid(args.name, params, extra, queue=args.queue, dry_run=args.dry_run)
+    else:
+        print(write_table(args.name, params, args.out), end="")
+
+
 def episode_record(episode) -> dict:
     """An episode in the SPEC's episode format, with ``frame_id`` and ``t_norm`` on every frame."""
     t_norm = normalize_times([f.t for f in episode.frames])
@@ -227,6 +242,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=5001)
     p.set_defaults(run=_serve)
+
+    p = sub.add_parser("grid", help="the paper's ablation grids as DVC experiments, and their results table")
+    p.add_argument("action", choices=("run", "table"))
+    p.add_argument("name", help="temporal | query_tokens | components | learning")
+    p.add_argument("-S", "--set", action="append", help="extra override for every variant, e.g. -S train.epochs=1")
+    p.add_argument("--queue", action="store_true", help="queue the experiments (then: dvc exp run --run-all)")
+    p.add_argument("--dry-run", action="store_true", help="print the dvc commands only")
+    p.add_argument("--out", type=Path, help="table: also write it to this markdown file")
+    p.set_defaults(run=_grid)
 
     p = sub.add_parser("inspect", help="print every episode of a shard folder after preprocessing")
     p.add_argument("shard_dir", type=Path, help="a split folder, or the folder holding the splits")

@@ -19,6 +19,7 @@ from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.io import atomic_dir, load_json, write_json
 from dygenc.model.checkpoint import build_model, save_model
 from dygenc.model.dygenc import GraphPath
+from dygenc.model.llm import text_to_embedding_map
 from dygenc.params import Params, flatten, to_dict
 from dygenc.precision import resolve_precision
 from dygenc.tracking import artifact_location, provenance, tracking_uri
@@ -105,11 +106,24 @@ def align_stage(params: Params, shards: str, embeddings: str, out: str | Path, m
         })  # fmt: skip
     with atomic_dir(out) as tmp:
         if cfg.enabled:
-            save_file({k: v.contiguous() for k, v in graph_path.state_dict().items()}, str(tmp / ALIGN_WEIGHTS))
+            save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(tmp / ALIGN_WEIGHTS))
         write_json(tmp / ALIGN_INFO, result)
     if metrics:
         write_json(metrics, result)
     return result
+
+
+def start_from_alignment(model, weights: dict, table) -> None:
+    """Stage 2 starts from stage 1: the graph path's weights, and for an ``aligned`` projector the
+    stage-1 head followed by a least-squares map into the LLM's input embeddings."""
+    model.graph_path.load_state_dict({k.removeprefix("graph_path."): v for k, v in weights.items()
+                                      if k.startswith("graph_path.")})  # fmt: skip
+    if model.cfg.projector == "aligned":
+        head = torch.nn.Linear(*reversed(weights["head.weight"].shape))
+        head.load_state_dict({"weight": weights["head.weight"], "bias": weights["head.bias"]})
+        short = [t for t in table.texts if len(t.split()) <= 4]
+        weight, bias = text_to_embedding_map(short, table.vectors[table.rows(short)], model.llm, model.tokenizer)
+        model.projector.start_aligned(head, weight, bias)
 
 
 def _fingerprint(params: Params) -> str:
@@ -142,7 +156,7 @@ def train_stage(
         model.cast_frozen(torch.bfloat16)
     align_info = load_json(Path(align) / ALIGN_INFO) if align else {"enabled": False}
     if align_info.get("enabled"):
-        model.graph_path.load_state_dict(load_file(str(Path(align) / ALIGN_WEIGHTS)))
+        start_from_alignment(model, load_file(str(Path(align) / ALIGN_WEIGHTS)), dm.table)
     quick = dm.batches(dm.questions(params.evaluate.split, t.val_accuracy_questions)) if t.val_accuracy_questions else []
     module = DyGEncModule(model, t, quick)
 

@@ -18,10 +18,11 @@ import yaml
 VARIANTS = ("dygenc", "full_text", "zero_shot", "question_only")
 TEMPORAL_ENCODINGS = ("none", "rope", "ape", "te")
 GNN_NORMS = ("batch", "layer", "none")
-POOLINGS = ("mean", "attention")
+POOLINGS = ("mean", "attention", "none")
 DATASETS = ("star", "agqa", "episodes")
 PRECISIONS = ("auto", "32-true", "bf16-mixed", "16-mixed")
 ATTENTION = ("auto", "eager", "sdpa", "flash_attention_2")
+PROJECTORS = ("mlp", "aligned")
 
 
 class ParamsError(ValueError):
@@ -62,6 +63,7 @@ class GNNParams:
     norm: str = "batch"
     reverse_edges: bool = False
     pooling: str = "mean"
+    input_skip: bool = False  # add each node's own (linearly mapped) input to its output
 
 
 @dataclass
@@ -92,6 +94,7 @@ class ModelParams:
     max_graphs: int = 256  # longest graph sequence the model accepts
     system_prompt: str = "Answer the question about the scene in a few words."
     attn_implementation: str = "auto"  # auto: eager on CPU (faster for short prompts), sdpa on GPU
+    projector: str = "mlp"  # mlp (the paper) | aligned (starts in the LLM's embedding space; needs align)
     gnn: GNNParams = field(default_factory=GNNParams)
     qformer: QFormerParams = field(default_factory=QFormerParams)
     lora: LoRAParams = field(default_factory=LoRAParams)
@@ -123,7 +126,8 @@ class TrainParams:
     batch_size: int = 32
     micro_batch_size: int = 16
     lr: float = 2e-5
-    graph_lr: float = 1e-4  # the newly initialized graph modules (GNN, temporal, Q-Former, projector)
+    graph_lr: float = 1e-4  # the graph path (GNN, temporal encoding, Q-Former)
+    projector_lr: float | None = None  # the projector (default: graph_lr)
     weight_decay: float = 0.05
     betas: list[float] = field(default_factory=lambda: [0.9, 0.95])
     warmup_epochs: float = 1.0
@@ -187,6 +191,7 @@ class Params:
         _choice("model.gnn.norm", self.model.gnn.norm, GNN_NORMS)
         _choice("model.gnn.pooling", self.model.gnn.pooling, POOLINGS)
         _choice("model.attn_implementation", self.model.attn_implementation, ATTENTION)
+        _choice("model.projector", self.model.projector, PROJECTORS)
         _choice("train.precision", self.train.precision, PRECISIONS)
         m = self.model
         if not m.uses_graph_encoder:
@@ -209,6 +214,8 @@ class Params:
             raise ParamsError(f"model.graph_dim={m.graph_dim} must be even and divisible by qformer.heads")
         if m.gnn.hidden_dim % m.gnn.heads:
             raise ParamsError(f"model.gnn.hidden_dim={m.gnn.hidden_dim} must be divisible by model.gnn.heads")
+        if m.projector == "aligned" and not self.align.enabled:
+            raise ParamsError("model.projector=aligned starts from the stage-1 head: set align.enabled=true")
         if self.align.enabled and not m.uses_graph_encoder:
             raise ParamsError(f"align.enabled=true pre-trains the graph encoder, which variant {m.variant!r} lacks")
         t = self.train

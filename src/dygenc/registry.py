@@ -113,9 +113,13 @@ class _Local:
 
 
 def _requirements() -> list[str]:
-    from importlib.metadata import requires
+    """The package's own runtime requirements (its code travels with the model)."""
+    from importlib.metadata import PackageNotFoundError, requires
 
-    return [r for r in (requires("dygenc") or []) if "extra ==" not in r]
+    try:
+        return [r for r in (requires("dygenc") or []) if "extra ==" not in r]
+    except PackageNotFoundError:  # running from a source checkout
+        return []
 
 
 def _version_accuracy(client: MlflowClient, name: str, version) -> float | None:

@@ -136,17 +136,12 @@ class DyGEncModule(L.LightningModule):
         self.log("train/skipped_batches_total", float(self.skipped_batches))
 
     def parameter_groups(self) -> list[dict]:
-        llm = [p for p in self.model.llm.parameters() if p.requires_grad]
-        graph = [
-            p
-            for module in (self.model.graph_path, self.model.projector)
-            if module is not None
-            for p in module.parameters()
-            if p.requires_grad
-        ]
-        groups = [{"name": "llm", "params": llm, "lr": self.params.lr}]
-        if graph:
-            groups.append({"name": "graph", "params": graph, "lr": self.params.graph_lr})
+        groups = [{"name": "llm", "params": [p for p in self.model.llm.parameters() if p.requires_grad],
+                   "lr": self.params.lr}]  # fmt: skip
+        if self.model.graph_path is not None:
+            groups.append({"name": "graph", "params": list(self.model.graph_path.parameters()), "lr": self.params.graph_lr})
+            groups.append({"name": "projector", "params": list(self.model.projector.parameters()),
+                           "lr": self.params.projector_lr or self.params.graph_lr})  # fmt: skip
         return groups
 
     def configure_optimizers(self):

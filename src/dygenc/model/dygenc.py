@@ -31,7 +31,8 @@ class GraphPath(nn.Module):
         super().__init__()
         g = cfg.gnn
         self.encoder = GraphTransformer(
-            feature_dim, g.hidden_dim, cfg.graph_dim, g.layers, g.heads, g.dropout, g.norm, g.reverse_edges, g.pooling
+            feature_dim, g.hidden_dim, cfg.graph_dim, g.layers, g.heads, g.dropout, g.norm, g.reverse_edges, g.pooling,
+            g.input_skip,
         )
         self.temporal = build_temporal_encoding(cfg.temporal_encoding, cfg.graph_dim)
         q = cfg.qformer
@@ -43,14 +44,23 @@ class GraphPath(nn.Module):
         )
 
     def graph_tokens(self, batch: GraphBatch) -> tuple[Tensor, Tensor]:
-        """-> tokens [B, m, d] (one per graph, time-encoded, zero at padding) and padding mask [B, m]."""
-        h = self.encoder(batch.x, batch.edge_index, batch.edge_attr, batch.node_graph, batch.num_graphs)  # [G, d]
-        m = int(batch.seq_lens.max())
+        """-> tokens [B, m, d] (one per graph, or one per node with pooling "none"; time-encoded, zero
+        at padding) and the padding mask [B, m]."""
+        h = self.encoder(batch.x, batch.edge_index, batch.edge_attr, batch.node_graph, batch.num_graphs)
+        if h.shape[0] == batch.num_graphs:  # [G, d]: one token per graph
+            question, slot, time, lengths = batch.graph_question, batch.graph_slot, batch.t_norm, batch.seq_lens
+        else:  # [N, d]: one token per node, in graph order, each with its frame's time
+            question = batch.graph_question[batch.node_graph]
+            lengths = torch.bincount(question, minlength=batch.size)
+            starts = torch.cumsum(lengths, 0) - lengths
+            slot = torch.arange(h.shape[0], device=h.device) - starts[question]
+            time = batch.t_norm[batch.node_graph]
+        m = int(lengths.max())
         tokens = h.new_zeros(batch.size, m, h.shape[1])
-        tokens[batch.graph_question, batch.graph_slot] = h
+        tokens[question, slot] = h
         t = batch.t_norm.new_zeros(batch.size, m)
-        t[batch.graph_question, batch.graph_slot] = batch.t_norm
-        padding = torch.arange(m, device=h.device)[None, :] >= batch.seq_lens[:, None]
+        t[question, slot] = time
+        padding = torch.arange(m, device=h.device)[None, :] >= lengths[:, None]
         tokens = self.temporal(tokens, t).masked_fill(padding.unsqueeze(-1), 0.0)
         return tokens, padding
 
@@ -81,7 +91,9 @@ class DyGEnc(nn.Module):
         self.prompts = PromptBuilder(tokenizer, cfg.system_prompt)
         if cfg.uses_graph_encoder:
             self.graph_path = GraphPath(cfg, feature_dim, question_dim)
-            self.projector = Projector(cfg.graph_dim, llm.get_input_embeddings().weight.shape[1])
+            d_llm = llm.get_input_embeddings().weight.shape[1]
+            hidden = question_dim if cfg.projector == "aligned" else d_llm
+            self.projector = Projector(cfg.graph_dim, d_llm, hidden, cfg.projector)
         else:
             self.graph_path = None
             self.projector = None
@@ -192,6 +204,11 @@ class DyGEnc(nn.Module):
         if self.graph_path is None:
             mine = full if self.cfg.graph_text_in_prompt else [0] * batch.size
         else:
-            n = self.cfg.num_query_tokens if self.cfg.sequence_encoder else None
-            mine = [(n or int(m)) + 2 for m in batch.seq_lens.tolist()]  # + <graph> and </graph>
+            if self.cfg.sequence_encoder:
+                counts = [self.cfg.num_query_tokens] * batch.size
+            elif self.cfg.gnn.pooling == "none":
+                counts = torch.bincount(batch.graph_question[batch.node_graph], minlength=batch.size).tolist()
+            else:
+                counts = batch.seq_lens.tolist()
+            mine = [n + 2 for n in counts]  # + <graph> and </graph>
         return mine, full

@@ -103,6 +103,20 @@ def add_lora(model: nn.Module, params: LoRAParams, trainable_token_ids: list[int
     return get_peft_model(model, config)
 
 
+@torch.no_grad()
+def text_to_embedding_map(texts: list[str], text_vectors: torch.Tensor, llm: nn.Module, tokenizer):
+    """Least-squares affine map from the text encoder's space to the LLM's input embeddings, fitted
+    on short strings (labels, answers): each string's target is the mean embedding of its tokens.
+
+    -> (weight [text dim, d_llm], bias [d_llm]).
+    """
+    table = llm.get_input_embeddings().weight.float()
+    targets = torch.stack([table[tokenizer(t, add_special_tokens=False).input_ids].mean(0) for t in texts])
+    x = torch.cat([text_vectors.float(), torch.ones(len(texts), 1)], dim=1)
+    solution = torch.linalg.lstsq(x, targets, driver="gelsd").solution  # [text dim + 1, d_llm]
+    return solution[:-1], solution[-1]
+
+
 @dataclass
 class EncodedPrompt:
     """Token ids of one prompt; ``soft_slots`` are the positions the soft graph tokens fill."""

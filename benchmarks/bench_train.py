@@ -1,0 +1,161 @@
+"""Benchmark of one training step: samples/s and peak memory, DyGEnc against the full-text baseline
+and against a naive step.
+
+Three settings run on the same batches of the embedded sample (batch 32, SmolLM2-135M + LoRA):
+
+- ``dygenc``: the project's step: k soft tokens, bf16 autocast with the frozen LLM stored in bf16,
+  eager attention on the CPU, logits only at answer positions;
+- ``full_text``: the same step for the full-text fine-tuning baseline (graphs textualized in the
+  prompt), to show what the soft tokens save;
+- ``naive``: DyGEnc's inputs through the textbook step: float32, SDPA attention, and the LLM's own
+  loss over full-vocabulary logits at every position.
+
+Each setting runs in its own process, so that the peak resident memory (ru_maxrss) is its own.
+The figures are printed and written as JSON to ``--out``.
+
+Run from the repository root (it prepares a small sample in a temporary folder unless given one):
+
+    python benchmarks/bench_train.py [--steps 5] [--out benchmarks/results/train.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+SETTINGS = ("dygenc", "full_text", "naive")
+BATCH = 32
+
+
+def prepare_sample(root: Path) -> tuple[Path, Path]:
+    from dygenc.cli import main
+
+    main(["sample", str(root / "data"), "--train-questions", "320", "--val-questions", "40"])
+    main(["prepare", "--dataset", "star", "--raw", str(root / "data"), "--out", str(root / "shards")])
+    main(["embed", "--shards", str(root / "shards"), "--out", str(root / "embeddings")])
+    return root / "shards", root / "embeddings"
+
+
+def naive_loss(model, batch):
+    """The textbook step: the LLM's own loss, which projects every position onto the vocabulary."""
+    import torch
+
+    soft, counts = model.soft_tokens(batch)
+    prompts = model.encode_prompts(batch, counts, with_answers=True)
+    width = max(len(p.input_ids) + len(p.answer_ids) for p in prompts)
+    ids = torch.full((len(prompts), width), model.prompts.filler, dtype=torch.long)
+    labels = torch.full((len(prompts), width), -100, dtype=torch.long)
+    mask = torch.zeros((len(prompts), width), dtype=torch.long)
+    for b, p in enumerate(prompts):
+        sequence = p.input_ids + p.answer_ids
+        ids[b, : len(sequence)] = torch.tensor(sequence)
+        labels[b, len(p.input_ids) : len(sequence)] = torch.tensor(p.answer_ids)
+        mask[b, : len(sequence)] = 1
+    embeds = model._embed(ids, prompts, [0] * len(prompts), soft)
+    return model.llm(inputs_embeds=embeds, attention_mask=mask, labels=labels).loss
+
+
+def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
+    import torch
+
+    from dygenc.data.datamodule import DyGEncDataModule
+    from dygenc.model.checkpoint import build_model
+    from dygenc.params import load_params
+
+    params = load_params("params.yaml")
+    cfg = params.model
+    if setting == "full_text":
+        cfg = dataclasses.replace(cfg, variant="full_text", temporal_encoding="none", sequence_encoder=False,
+                                  qformer=dataclasses.replace(cfg.qformer, question_aware=False))  # fmt: skip
+    if setting == "naive":
+        cfg = dataclasses.replace(cfg, attn_implementation="sdpa")
+    dm = DyGEncDataModule(shards, embeddings, batch_size=BATCH, max_graphs=cfg.max_graphs, with_text=True)
+    dm.setup()
+    torch.manual_seed(0)
+    model = build_model(cfg, dm.feature_dim, dm.table.dim).train()
+    batches = dm.batches(dm.questions("train", BATCH * (steps + 1)), BATCH)
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    if setting == "naive":
+        autocast, loss_fn = torch.autocast("cpu", enabled=False), naive_loss
+    else:
+        model.cast_frozen(torch.bfloat16)
+        autocast, loss_fn = torch.autocast("cpu", dtype=torch.bfloat16), type(model).loss
+
+    def step(batch) -> float:
+        with autocast:
+            loss = loss_fn(model, batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        return float(loss)
+
+    step(batches[0])  # warm-up: allocations, kernels
+    tokens = [sum(len(p.input_ids) + len(p.answer_ids) for p in model.encode_prompts(
+        b, [cfg.num_query_tokens] * b.size if cfg.variant == "dygenc" else None, True)) / b.size for b in batches[1:]]  # fmt: skip
+    start = time.perf_counter()
+    for batch in batches[1:]:
+        step(batch)
+    seconds = time.perf_counter() - start
+    return {
+        "setting": setting,
+        "samples_per_s": BATCH * steps / seconds,
+        "seconds_per_step": seconds / steps,
+        "tokens_per_sample": sum(tokens) / len(tokens),
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=5, help="timed steps per setting (after one warm-up)")
+    parser.add_argument("--shards")
+    parser.add_argument("--embeddings")
+    parser.add_argument("--out", default="benchmarks/results/train.json")
+    parser.add_argument("--worker", choices=SETTINGS, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(worker(args.worker, args.shards, args.embeddings, args.steps)))
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ.setdefault("DYGENC_CACHE_DIR", str(Path(tmp) / "cache"))
+        shards, embeddings = (args.shards, args.embeddings) if args.shards else prepare_sample(Path(tmp))
+        results = {}
+        for setting in SETTINGS:
+            command = [sys.executable, __file__, "--worker", setting, "--shards", str(shards),
+                       "--embeddings", str(embeddings), "--steps", str(args.steps)]  # fmt: skip
+            out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+            results[setting] = json.loads(out.strip().splitlines()[-1])
+    report = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine()},
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "batch_size": BATCH,
+        "results": results,
+        "speedup_over_naive": results["dygenc"]["samples_per_s"] / results["naive"]["samples_per_s"],
+        "dygenc_over_full_text": results["dygenc"]["samples_per_s"] / results["full_text"]["samples_per_s"],
+    }
+    print(f"{'setting':<10} {'samples/s':>10} {'s/step':>8} {'tokens':>8} {'peak MiB':>9}")
+    for r in results.values():
+        print(f"{r['setting']:<10} {r['samples_per_s']:>10.2f} {r['seconds_per_step']:>8.2f} "
+              f"{r['tokens_per_sample']:>8.1f} {r['peak_rss_mib']:>9.0f}")  # fmt: skip
+    print(f"DyGEnc step vs naive step: {report['speedup_over_naive']:.2f}x; "
+          f"DyGEnc vs full-text baseline: {report['dygenc_over_full_text']:.2f}x")
+    from dygenc.io import write_json
+
+    write_json(args.out, report)
+    print(f"written to {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,158 @@
+"""The paper's ablation grids as DVC experiments, and their results table from MLflow.
+
+Each grid is a list of named variants, each a set of params overrides. ``dygenc grid run NAME``
+hands every variant to DVC (``dvc exp run -S ...``, queued with ``--queue`` for
+``dvc exp run --run-all``), tagged in MLflow with the grid and variant names; ``dygenc grid table
+NAME`` reads those runs back and prints a table shaped like the paper's.
+"""
+
+from __future__ import annotations
+
+import copy
+import shlex
+import subprocess
+from pathlib import Path
+
+import yaml
+
+from dygenc.evaluation.metrics import STAR_TYPES
+from dygenc.params import Params, ParamsError, from_dict, to_dict
+from dygenc.tracking import tracking_uri
+
+_NO_GRAPH = {"model.temporal_encoding": "none", "model.sequence_encoder": False, "model.qformer.question_aware": False,
+             "align.enabled": False, "model.projector": "mlp"}  # fmt: skip
+_PAPER = {"align.enabled": False, "model.qformer.question_aware": False, "model.projector": "mlp",
+          "model.gnn.pooling": "mean"}  # fmt: skip
+
+GRIDS: dict[str, dict[str, dict]] = {
+    # paper Table I: temporal encoding at k = 1
+    "temporal": {name: {"model.temporal_encoding": name, "model.num_query_tokens": 1} for name in ("te", "ape", "rope")},
+    # paper Table II: number of Q-Former query tokens
+    "query_tokens": {f"k{k}": {"model.num_query_tokens": k} for k in (1, 2, 4, 16)},
+    # paper Table III: components, with the text baselines and the question-only floor
+    "components": {
+        "zero_shot": {"model.variant": "zero_shot", "train.epochs": 0, **_NO_GRAPH},
+        "full_text": {"model.variant": "full_text", **_NO_GRAPH},
+        "GE": {"model.temporal_encoding": "none", "model.sequence_encoder": False, "model.qformer.question_aware": False},
+        "GE+TE": {"model.temporal_encoding": "rope", "model.sequence_encoder": False, "model.qformer.question_aware": False},
+        "GE+SE": {"model.temporal_encoding": "none", "model.sequence_encoder": True},
+        "GE+TE+SE": {"model.temporal_encoding": "rope", "model.sequence_encoder": True},
+        "question_only": {"model.variant": "question_only", **_NO_GRAPH},
+    },
+    # what makes the graph path learn on a small sample: the paper's recipe, then each mechanism
+    "learning": {
+        "paper": dict(_PAPER),
+        "question_aware": {**_PAPER, "model.qformer.question_aware": True},
+        "align": {**_PAPER, "align.enabled": True},
+        "align+question_aware": {**_PAPER, "align.enabled": True, "model.qformer.question_aware": True},
+        "align+question_aware+attention_pool": {**_PAPER, "align.enabled": True,
+                                                "model.qformer.question_aware": True, "model.gnn.pooling": "attention"},
+        "all (default)": {},
+    },
+}
+
+
+def grid(name: str) -> dict[str, dict]:
+    if name not in GRIDS:
+        raise ParamsError(f"unknown grid {name!r}; choose one of: {', '.join(GRIDS)}")
+    return GRIDS[name]
+
+
+def _set(values: dict, dotted: str, value) -> None:
+    *path, last = dotted.split(".")
+    for key in path:
+        values = values.setdefault(key, {})
+    values[last] = value
+
+
+def variant_params(base: Params, overrides: dict) -> Params:
+    """The params a variant trains with; refuses impossible combinations before any work."""
+    values = copy.deepcopy(to_dict(base))
+    for dotted, value in overrides.items():
+        _set(values, dotted, value)
+    return from_dict(values)
+
+
+def experiment_commands(name: str, base: Params, extra: dict, queue: bool) -> list[list[str]]:
+    """One ``dvc exp run`` per variant, every variant validated first."""
+    commands = []
+    for variant, overrides in grid(name).items():
+        settings = {**extra, **overrides, "mlflow.tags.ablation": name, "mlflow.tags.variant": variant,
+                    "mlflow.run_name": f"{name}/{variant}", "mlflow.tracking_uri": tracking_uri(base.mlflow)}  # fmt: skip
+        try:
+            variant_params(base, settings)
+        except ParamsError as err:
+            raise ParamsError(f"grid {name} variant {variant}: {err}") from None
+        command = ["dvc", "exp", "run", *(["--queue"] if queue else []), "-n", _exp_name(name, variant)]
+        for key, value in settings.items():
+            command += ["-S", f"{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}"]
+        commands.append(command)
+    return commands
+
+
+def _exp_name(grid_name: str, variant: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in f"{grid_name}-{variant}").strip("-").lower()
+
+
+def run_grid(name: str, base: Params, extra: dict, queue: bool, dry_run: bool, log=print) -> None:
+    commands = experiment_commands(name, base, extra, queue)
+    for command in commands:
+        log(shlex.join(command))
+        if not dry_run:
+            subprocess.run(command, check=True)
+    if queue and not dry_run:
+        log(f"queued {len(commands)} experiments: run them with `dvc exp run --run-all` (add -j N for N at once)")
+
+
+def results(name: str, base: Params) -> list[dict]:
+    """The latest finished train run of each variant of a grid, from MLflow."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri(base.mlflow))
+    experiment = client.get_experiment_by_name(base.mlflow.experiment)
+    if experiment is None:
+        return []
+    runs = client.search_runs(
+        [experiment.experiment_id],
+        filter_string=f"tags.ablation = '{name}' and tags.`dygenc.stage` = 'train'",
+        order_by=["attributes.start_time DESC"],
+    )
+    latest: dict[str, dict] = {}
+    for run in runs:
+        variant = run.data.tags.get("variant")
+        if variant in latest or "eval/accuracy" not in run.data.metrics:
+            continue
+        latest[variant] = {"variant": variant, "run_id": run.info.run_id, **run.data.metrics}
+    order = list(grid(name)) if name in GRIDS else sorted(latest)
+    return [latest[v] for v in order if v in latest]
+
+
+def table(rows: list[dict], title: str) -> str:
+    """Markdown table: per STAR type, Average, shuffled-graph accuracy, compression, training time."""
+    header = ["Setup", *STAR_TYPES, "Avg.", "Shuffled", "Compr.", "Train s"]
+    lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        cells = [r["variant"]]
+        cells += [_fmt(r.get(f"eval/accuracy_by_type_{t}")) for t in STAR_TYPES]
+        cells += [_fmt(r.get("eval/accuracy")), _fmt(r.get("eval/accuracy_shuffled_graphs"))]
+        compression = r.get("model/compression")
+        cells.append(f"{compression:.2f}x" if compression is not None else "-")
+        seconds = r.get("train/seconds")
+        cells.append(f"{seconds:.0f}" if seconds is not None else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(value) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def write_table(name: str, base: Params, out: str | Path | None) -> str:
+    text = table(results(name, base), f"Grid {name} ({len(grid(name))} variants)")
+    if out:
+        from dygenc.io import atomic_file
+
+        with atomic_file(out) as handle:
+            handle.write(text)
+    return text
+

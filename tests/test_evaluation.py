@@ -1,0 +1,123 @@
+import json
+
+import pytest
+import torch
+
+from dygenc.data.graphs import Graph, answer_matches
+from dygenc.evaluation.metrics import accuracy_by_type, agqa_table, mark, star_table, text_metrics
+
+
+def test_accuracy_rule_normalizes_and_needs_whole_words():
+    assert answer_matches("The closet/cabinet.", "closet/cabinet")
+    assert answer_matches("I think it was the BOOK!", "The book.")
+    assert answer_matches("Put down the book.", "put down book")
+    assert not answer_matches("The doorway.", "door")
+    assert not answer_matches("cabinet", "closet/cabinet")
+    assert not answer_matches("anything", None)
+
+
+def records(rows):
+    return mark([{"prediction": p, "answer": a, "type": t, "categories": c} for p, a, t, c in rows])
+
+
+def test_star_table_by_type_and_question_weighted_average():
+    table = star_table(records([
+        ("the cup", "cup", "Interaction", {}), ("a box", "cup", "Interaction", {}),
+        ("door", "door", "Sequence", {}), ("bed", "bed", "Sequence", {}), ("bed", "sofa", "Sequence", {}),
+        ("x", "y", "Feasibility", {}),
+    ]))  # fmt: skip
+    assert list(table) == ["Interaction", "Sequence", "Feasibility", "Average"]
+    assert table["Interaction"] == 0.5 and table["Sequence"] == pytest.approx(2 / 3)
+    assert table["Feasibility"] == 0.0 and table["Average"] == pytest.approx(3 / 6)
+
+
+def test_agqa_table_counts_a_question_in_every_category_it_lists():
+    rows = records([
+        ("yes", "yes", "binary", {"global": ["exists", "obj-rel"], "semantic": ["object"], "structural": ["verify"], "ans_type": ["binary"]}),
+        ("no", "yes", "binary", {"global": ["exists"], "semantic": ["relation"], "structural": ["verify"], "ans_type": ["binary"]}),
+        ("a cup", "cup", "open", {"global": ["obj-rel", "sequencing"], "semantic": ["object"], "structural": ["query"], "ans_type": ["open"]}),
+    ])  # fmt: skip
+    table = agqa_table(rows)
+    assert table["global"] == {"obj-rel": 1.0, "sequencing": 1.0, "exists": 0.5}
+    assert list(table["global"]) == ["obj-rel", "sequencing", "exists"]  # paper column order
+    assert table["semantic"] == {"object": 1.0, "relation": 0.0}
+    assert table["structural"] == {"query": 1.0, "verify": 0.5}
+    assert table["ans_type"] == {"binary": 0.5, "open": 1.0}
+    assert table["all"] == pytest.approx(2 / 3)
+    assert accuracy_by_type(rows) == table
+
+
+def test_local_evaluate_modules_work_offline(monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
+    same = text_metrics(["the cup is on the table", "open the door"], ["the cup is on the table", "open the door"],
+                        "sentence-transformers/all-MiniLM-L6-v2")  # fmt: skip
+    assert same["bleu"] == pytest.approx(1.0)
+    assert same["meteor"] > 0.95 and same["bertscore"] > 0.99
+    different = text_metrics(["a red bicycle"], ["the cup is on the table"], "sentence-transformers/all-MiniLM-L6-v2")
+    assert different["bleu"] < 0.2 and different["meteor"] < 0.2 and different["bertscore"] < same["bertscore"]
+
+
+def test_pcst_retrieval_keeps_the_query_relevant_nodes(tmp_path):
+    from dygenc.data.embeddings import Embedder, LabelTable
+    from dygenc.params import RetrievalParams
+    from dygenc.retrieval import retrieve_subgraph
+
+    graph = Graph(
+        nodes=("person", "refrigerator", "table", "window", "shoe", "pillow", "lamp"),
+        edges=((0, 1, "opening"), (0, 2, "near"), (2, 3, "beside"), (3, 4, "under"), (4, 5, "beside"),
+               (5, 6, "beside")),
+    )  # fmt: skip
+    question = "Which appliance did the person open, the refrigerator?"
+    texts = list(graph.nodes) + [e for _, _, e in graph.edges] + [question]
+    embedder = Embedder("sentence-transformers/all-MiniLM-L6-v2", tmp_path)
+    table = LabelTable(embedder.encoder_name, list(dict.fromkeys(texts)), embedder.embed(list(dict.fromkeys(texts))))
+    q = table.vectors[table.index[question]]
+    sub = retrieve_subgraph(graph, q, table, RetrievalParams(topk=2, topk_e=1, cost_e=0.5))
+    assert {"person", "refrigerator"} <= set(sub.nodes)
+    assert len(sub.nodes) < len(graph.nodes)
+    assert ("person", "refrigerator", "opening") in {(sub.nodes[s], sub.nodes[t], e) for s, t, e in sub.edges}
+
+
+def test_shuffled_graphs_never_pair_a_question_with_its_own_episode(prepared):
+    from dygenc.data.datamodule import DyGEncDataModule
+    from dygenc.evaluation.stage import shuffled_graphs
+
+    dm = DyGEncDataModule(prepared["shards"], prepared["embeddings"], batch_size=8, max_graphs=256)
+    samples = dm.questions("val")
+    shuffled = shuffled_graphs(samples, seed=3)
+    by_frames = {id(s.frames): s.episode_id for s in samples}
+    assert [s.question.question_id for s in shuffled] == [s.question.question_id for s in samples]
+    assert all(by_frames[id(new.frames)] != old.episode_id for new, old in zip(shuffled, samples))
+
+
+def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_params, tmp_path, monkeypatch):
+    from dygenc.data.datamodule import DyGEncDataModule
+    from dygenc.evaluation.stage import evaluate_stage
+    from dygenc.model.checkpoint import build_model, save_model
+
+    monkeypatch.chdir(tmp_path)
+    tiny_params.mlflow.tracking_uri = f"sqlite:///{tmp_path}/mlflow.db"
+    dm = DyGEncDataModule(prepared["shards"], prepared["embeddings"], batch_size=8, max_graphs=256)
+    dm.setup()
+    torch.manual_seed(0)
+    model = build_model(tiny_params.model, dm.feature_dim, dm.table.dim)
+    save_model(tmp_path / "model", model, {"feature_dim": dm.feature_dim, "question_dim": dm.table.dim,
+                                          "text_encoder": "sentence-transformers/all-MiniLM-L6-v2", "lap_pe_k": 4})  # fmt: skip
+    tiny_params.evaluate.max_new_tokens = 3
+    result = evaluate_stage(tiny_params, str(tmp_path / "model"), str(prepared["shards"]), str(prepared["embeddings"]),
+                            str(tmp_path / "eval"), str(tmp_path / "metrics" / "eval.json"), str(tmp_path / "plots"),
+                            log=lambda *_: None)  # fmt: skip
+    saved = json.loads((tmp_path / "metrics" / "eval.json").read_text())
+    assert saved == json.loads(json.dumps(result))
+    for key in ("accuracy", "accuracy_by_type", "accuracy_shuffled_graphs", "n_questions", "llm_input_tokens",
+                "bleu", "meteor", "bertscore", "retrieval"):  # fmt: skip
+        assert key in saved, key
+    assert saved["n_questions"] == 24
+    assert set(saved["accuracy_by_type"]) >= {"Average"}
+    assert saved["llm_input_tokens"]["graph"] == 2 + 2  # k soft tokens + <graph> and </graph>
+    assert saved["llm_input_tokens"]["full_text"] > 50
+    assert 0 <= saved["retrieval"]["nodes_kept"] <= 1
+    lines = (tmp_path / "eval" / "predictions.jsonl").read_text().splitlines()
+    assert len(lines) == 24 and {"prediction", "answer", "correct", "type"} <= set(json.loads(lines[0]))
+    assert json.loads((tmp_path / "plots" / "accuracy_by_type.json").read_text())

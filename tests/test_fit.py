@@ -1,0 +1,73 @@
+import json
+
+import pytest
+
+from dygenc.fit import align_stage, train_stage
+from dygenc.params import from_dict
+
+
+@pytest.fixture
+def params(tiny_llm_dir, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    return from_dict({
+        "model": {"llm": str(tiny_llm_dir), "graph_dim": 32, "num_query_tokens": 1,
+                  "gnn": {"layers": 2, "heads": 2, "hidden_dim": 32},
+                  "qformer": {"heads": 2, "ffn_mult": 2, "question_aware": True}, "projector": "aligned"},
+        "align": {"enabled": True, "epochs": 2, "batch_size": 16},
+        "train": {"epochs": 2, "batch_size": 16, "micro_batch_size": 8, "precision": "32-true",
+                  "val_accuracy_questions": 8, "lr": 1e-3, "graph_lr": 1e-3},
+        "mlflow": {"tracking_uri": f"sqlite:///{tmp_path}/mlflow.db"},
+    })  # fmt: skip
+
+
+def run_train(params, prepared, tmp_path):
+    return train_stage(params, str(prepared["shards"]), str(prepared["embeddings"]), tmp_path / "model",
+                       align=tmp_path / "align", checkpoints=tmp_path / "ckpt", metrics=str(tmp_path / "train.json"))  # fmt: skip
+
+
+def test_align_then_train_logs_to_mlflow_and_exports_the_model(params, prepared, tmp_path):
+    import mlflow
+
+    aligned = align_stage(params, str(prepared["shards"]), str(prepared["embeddings"]), tmp_path / "align")
+    assert aligned["enabled"] and aligned["epochs"] == 2 and 0 <= aligned["val_accuracy"] <= 1
+    result = run_train(params, prepared, tmp_path)
+    assert (tmp_path / "model" / "config.json").is_file() and (tmp_path / "model" / "weights.safetensors").is_file()
+    assert json.loads((tmp_path / "train.json").read_text())["run_id"] == result["run_id"]
+    assert not (tmp_path / "ckpt" / "resume.json").exists()  # finished: nothing to resume
+    client = mlflow.MlflowClient(params.mlflow.tracking_uri)
+    run = client.get_run(result["run_id"])
+    assert run.data.params["model.num_query_tokens"] == "1" and run.data.tags["dygenc.stage"] == "train"
+    assert {"model/trainable_params", "model/total_params", "model/compression", "val/loss",
+            "val/accuracy_subset", "train/loss", "align/val_accuracy"} <= set(run.data.metrics)  # fmt: skip
+    assert {"lr-AdamW/llm", "lr-AdamW/graph", "lr-AdamW/projector"} <= set(run.data.metrics)
+    assert len(client.get_metric_history(run.info.run_id, "lr-AdamW/llm")) > 2  # per optimizer step
+    assert len(client.get_metric_history(run.info.run_id, "val/loss")) == 2
+    artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+    assert {"checkpoints", "model"} <= artifacts
+
+
+def test_an_interrupted_training_resumes_from_its_last_checkpoint_in_the_same_run(params, prepared, tmp_path,
+                                                                                  monkeypatch):  # fmt: skip
+    import mlflow
+
+    from dygenc.training import DyGEncModule
+
+    params.align.enabled = False
+    params.model.projector = "mlp"
+    original = DyGEncModule.on_train_epoch_end
+
+    def crash_after_first_epoch(self):
+        original(self)
+        if self.current_epoch == 0:
+            raise KeyboardInterrupt  # the machine goes away after epoch 1 was checkpointed
+
+    monkeypatch.setattr(DyGEncModule, "on_train_epoch_end", crash_after_first_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        run_train(params, prepared, tmp_path / "x")
+    state = json.loads((tmp_path / "x" / "ckpt" / "resume.json").read_text())
+    assert (tmp_path / "x" / "ckpt" / "last.ckpt").is_file()
+    monkeypatch.setattr(DyGEncModule, "on_train_epoch_end", original)
+    result = run_train(params, prepared, tmp_path / "x")
+    assert result["run_id"] == state["run_id"] and result["epochs"] == 2
+    history = mlflow.MlflowClient(params.mlflow.tracking_uri).get_metric_history(result["run_id"], "val/loss")
+    assert len(history) == 2  # one per epoch, across both attempts

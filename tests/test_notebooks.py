@@ -1,0 +1,67 @@
+import json
+from pathlib import Path
+
+import nbformat
+import pytest
+import torch
+from nbclient import NotebookClient
+
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+
+
+def test_notebooks_are_committed_without_outputs():
+    books = sorted(NOTEBOOKS.glob("*.ipynb"))
+    assert {b.stem for b in books} == {"compare_runs", "qformer_attention", "dataset"}
+    for book in books:
+        for cell in nbformat.read(book, as_version=4).cells:
+            if cell.cell_type == "code":
+                assert not cell.outputs and cell.execution_count is None, f"{book.name} has stale outputs"
+
+
+@pytest.fixture(scope="module")
+def project(prepared, tmp_path_factory, tiny_llm_dir):
+    """A tiny project folder: params, a saved model, and two train runs in an MLflow store."""
+    import mlflow
+
+    from dygenc.data.datamodule import DyGEncDataModule
+    from dygenc.model.checkpoint import build_model, save_model
+    from dygenc.params import from_dict
+
+    root = tmp_path_factory.mktemp("project")
+    (root / "params.yaml").write_text(f"mlflow:\n  tracking_uri: sqlite:///{root}/mlflow.db\n")
+    params = from_dict({"model": {"llm": str(tiny_llm_dir), "graph_dim": 32, "num_query_tokens": 2,
+                                  "gnn": {"layers": 2, "heads": 2, "hidden_dim": 32},
+                                  "qformer": {"heads": 2, "ffn_mult": 2, "question_aware": True}}})  # fmt: skip
+    dm = DyGEncDataModule(prepared["shards"], prepared["embeddings"], batch_size=4, max_graphs=256)
+    dm.setup()
+    torch.manual_seed(0)
+    model = build_model(params.model, dm.feature_dim, dm.table.dim)
+    save_model(root / "model", model, {"feature_dim": dm.feature_dim, "question_dim": dm.table.dim,
+                                       "text_encoder": "sentence-transformers/all-MiniLM-L6-v2", "lap_pe_k": 4})  # fmt: skip
+    client = mlflow.MlflowClient(f"sqlite:///{root}/mlflow.db")
+    experiment = client.create_experiment("dygenc", artifact_location=(root / "mlartifacts").as_uri())
+    for variant, accuracy in (("rope", 0.7), ("te", 0.6)):
+        run = client.create_run(experiment, tags={"dygenc.stage": "train", "ablation": "temporal", "variant": variant})
+        for step, loss in enumerate((3.0, 2.0, 1.0)):
+            client.log_metric(run.info.run_id, "train/loss", loss, step=step)
+        client.log_metric(run.info.run_id, "val/loss", 1.5, step=2)
+        client.log_metric(run.info.run_id, "eval/accuracy", accuracy)
+        for qtype in ("Interaction", "Sequence"):
+            client.log_metric(run.info.run_id, f"eval/accuracy_by_type_{qtype}", accuracy)
+        client.set_terminated(run.info.run_id)
+    return root
+
+
+@pytest.mark.parametrize("name", ["compare_runs", "qformer_attention", "dataset"])
+def test_notebook_runs_top_to_bottom(name, project, prepared, monkeypatch):
+    monkeypatch.setenv("DYGENC_PROJECT", str(project))
+    monkeypatch.setenv("DYGENC_MODEL", str(project / "model"))
+    monkeypatch.setenv("DYGENC_SHARDS", str(prepared["shards"]))
+    monkeypatch.setenv("DYGENC_EMBEDDINGS", str(prepared["embeddings"]))
+    monkeypatch.setenv("DYGENC_RAW", str(prepared["root"] / "data"))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    book = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
+    NotebookClient(book, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(project)}}).execute()
+    outputs = [o for cell in book.cells if cell.cell_type == "code" for o in cell.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    assert any(o.output_type in ("display_data", "execute_result") for o in outputs)

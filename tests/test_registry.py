@@ -1,0 +1,156 @@
+import json
+
+import pytest
+import torch
+
+from dygenc.cli import main
+
+
+@pytest.fixture(scope="module")
+def saved_model(prepared, tmp_path_factory, tiny_llm_dir):
+    """A tiny (untrained) DyGEnc saved like the train stage does."""
+    from dygenc.data.datamodule import DyGEncDataModule
+    from dygenc.model.checkpoint import build_model, save_model
+    from dygenc.params import from_dict
+
+    params = from_dict({
+        "model": {"llm": str(tiny_llm_dir), "graph_dim": 32, "num_query_tokens": 1, "max_graphs": 8,
+                  "gnn": {"layers": 2, "heads": 2, "hidden_dim": 32}, "qformer": {"heads": 2, "ffn_mult": 2}},
+    })  # fmt: skip
+    dm = DyGEncDataModule(prepared["shards"], prepared["embeddings"], batch_size=4, max_graphs=256)
+    dm.setup()
+    torch.manual_seed(0)
+    model = build_model(params.model, dm.feature_dim, dm.table.dim)
+    out = tmp_path_factory.mktemp("saved") / "model"
+    save_model(out, model, {"feature_dim": dm.feature_dim, "question_dim": dm.table.dim,
+                            "text_encoder": "sentence-transformers/all-MiniLM-L6-v2", "lap_pe_k": 4})  # fmt: skip
+    return out, params
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch, saved_model):
+    """A real MLflow SQLite store in a temp project folder, and params pointing at it."""
+    import mlflow
+
+    monkeypatch.chdir(tmp_path)
+    _, params = saved_model
+    params.mlflow.tracking_uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = mlflow.MlflowClient(params.mlflow.tracking_uri)
+    experiment = client.create_experiment("dygenc", artifact_location=(tmp_path / "mlartifacts").as_uri())
+    return params, client, experiment
+
+
+def eval_json(path, client, experiment, accuracy, split="val"):
+    run = client.create_run(experiment)
+    path.write_text(json.dumps({"accuracy": accuracy, "split": split, "mlflow_run_id": run.info.run_id,
+                                "accuracy_shuffled_graphs": 0.2, "variant": "dygenc"}))  # fmt: skip
+    return path
+
+
+def episode(**overrides):
+    obj = {"episode_id": "robot-7", "frames": [
+        {"t": 0.0, "nodes": [{"id": "p", "label": "person"}, {"id": "m", "label": "espresso machine"}],
+         "edges": [{"source": "p", "target": "m", "label": "switching on"}]},
+        {"t": 2.0, "nodes": [{"id": "p", "label": "person"}, {"id": "k", "label": "kettle"}],
+         "edges": [{"source": "p", "target": "k", "label": "holding"}]},
+    ], "qa": [{"question": "Which machine did the person switch on?", "answer": "espresso machine"}]}  # fmt: skip
+    obj.update(overrides)
+    return obj
+
+
+def test_champion_moves_only_when_accuracy_beats_it_on_the_same_split(saved_model, store, tmp_path):
+    from dygenc.registry import register
+
+    model_dir, _ = saved_model
+    params, client, experiment = store
+    logs = []
+    first = register(params, str(model_dir), str(eval_json(tmp_path / "e1.json", client, experiment, 0.50)), logs.append)
+    assert first["promoted"] and first["version"] == 1 and first["reason"] == "no champion yet"
+    worse = register(params, str(model_dir), str(eval_json(tmp_path / "e2.json", client, experiment, 0.40)), logs.append)
+    assert not worse["promoted"] and worse["champion_accuracy_before"] == 0.50
+    assert client.get_model_version_by_alias("dygenc", "champion").version == "1"
+    better = register(params, str(model_dir), str(eval_json(tmp_path / "e3.json", client, experiment, 0.70)), logs.append)
+    assert better["promoted"] and better["champion_version_before"] == 1
+    assert client.get_model_version_by_alias("dygenc", "champion").version == "3"
+    other_split = register(params, str(model_dir), str(eval_json(tmp_path / "e4.json", client, experiment, 0.99, "test")),
+                           logs.append)  # fmt: skip
+    assert not other_split["promoted"] and "not comparable" in other_split["reason"]
+    assert "0.4000 does not beat champion v1's 0.5000" in logs[1]
+    run = client.get_run(json.loads((tmp_path / "e3.json").read_text())["mlflow_run_id"])
+    assert run.data.metrics["registry/promoted"] == 1.0 and "beats" in run.data.tags["registry.decision"]
+
+
+def test_pyfunc_round_trip_answers_with_unseen_labels(saved_model, store, tmp_path):
+    import mlflow
+
+    from dygenc.registry import register
+
+    model_dir, _ = saved_model
+    params, client, experiment = store
+    register(params, str(model_dir), str(eval_json(tmp_path / "e.json", client, experiment, 0.5)), lambda *_: None)
+    mlflow.set_tracking_uri(params.mlflow.tracking_uri)
+    loaded = mlflow.pyfunc.load_model("models:/dygenc@champion")
+    out = loaded.predict([{"episode": json.dumps(episode())}, {"episode": episode(), "question": "What is held?"}])
+    assert [o["question"] for o in out] == ["Which machine did the person switch on?", "What is held?"]
+    assert all(isinstance(o["answer"], str) and o["episode_id"] == "robot-7" for o in out)
+
+
+def test_answer_command_end_to_end_and_its_errors(saved_model, tmp_path, capsys):
+    model_dir, _ = saved_model
+    file = tmp_path / "episodes.jsonl"
+    file.write_text(json.dumps(episode()) + "\n")
+    assert main(["answer", "--model", str(model_dir), "--episode", str(file), "--format", "jsonl"]) == 0
+    (line,) = capsys.readouterr().out.splitlines()
+    assert json.loads(line)["question"] == "Which machine did the person switch on?"
+    assert main(["answer", "--model", str(model_dir), "--episode", str(file), "--question", "What was held?",
+                 "--retrieval"]) == 0  # fmt: skip
+    assert "What was held?" in capsys.readouterr().out
+
+    cases = {
+        "{broken\n": "malformed JSON",
+        json.dumps({"frames": []}) + "\n": "missing field 'episode_id'",
+        json.dumps(episode(frames=[])) + "\n": "has no frames",
+        json.dumps(episode(qa=[])) + "\n": "has no 'qa' and no question was given",
+        json.dumps(episode(frames=[{"t": i, "nodes": [{"id": "p", "label": f"person {i}"}]} for i in range(9)])) + "\n":
+            "more than the model's cap model.max_graphs=8",
+    }  # fmt: skip
+    for text, message in cases.items():
+        file.write_text(text)
+        assert main(["answer", "--model", str(model_dir), "--episode", str(file)]) == 2
+        assert message in capsys.readouterr().err
+
+
+def test_unknown_model_or_alias_is_a_clear_error(saved_model, store, tmp_path, capsys):
+    params, _, _ = store
+    (tmp_path / "params.yaml").write_text(f"mlflow:\n  tracking_uri: {params.mlflow.tracking_uri}\n")
+    file = tmp_path / "e.jsonl"
+    file.write_text(json.dumps(episode()) + "\n")
+    assert main(["--params", str(tmp_path / "params.yaml"), "answer", "--model", "models:/nope@champion",
+                 "--episode", str(file)]) == 2  # fmt: skip
+    assert "cannot load model 'models:/nope@champion'" in capsys.readouterr().err
+
+
+def test_serving_answers_and_survives_bad_requests(saved_model, store, tmp_path):
+    import mlflow
+    from fastapi.testclient import TestClient
+    from mlflow.pyfunc import scoring_server
+
+    from dygenc.registry import register
+
+    model_dir, _ = saved_model
+    params, client, experiment = store
+    register(params, str(model_dir), str(eval_json(tmp_path / "e.json", client, experiment, 0.5)), lambda *_: None)
+    mlflow.set_tracking_uri(params.mlflow.tracking_uri)
+    app = scoring_server.init(mlflow.pyfunc.load_model("models:/dygenc@champion"))
+    http = TestClient(app)
+
+    def post(payload):
+        return http.post("/invocations", content=json.dumps(payload), headers={"Content-Type": "application/json"})
+
+    bad = post({"dataframe_records": [{"episode": json.dumps(episode(frames=[]))}]})
+    assert bad.status_code == 400 and "has no frames" in bad.text
+    missing = post({"dataframe_records": [{"question": "?"}]})
+    assert missing.status_code == 400 and "missing field 'episode'" in missing.text
+    good = post({"dataframe_records": [{"episode": json.dumps(episode()), "question": "What is held?"}]})
+    assert good.status_code == 200
+    assert json.loads(good.text)["predictions"][0]["episode_id"] == "robot-7"
