@@ -20,9 +20,10 @@ def params(tiny_llm_dir, tmp_path, monkeypatch):
     })  # fmt: skip
 
 
-def run_train(params, prepared, tmp_path):
+def run_train(params, prepared, tmp_path, align=True):
     return train_stage(params, str(prepared["shards"]), str(prepared["embeddings"]), tmp_path / "model",
-                       align=tmp_path / "align", checkpoints=tmp_path / "ckpt", metrics=str(tmp_path / "train.json"))  # fmt: skip
+                       align=tmp_path / "align" if align else None, checkpoints=tmp_path / "ckpt",
+                       metrics=str(tmp_path / "train.json"))  # fmt: skip
 
 
 def test_align_then_train_logs_to_mlflow_and_exports_the_model(params, prepared, tmp_path):
@@ -54,20 +55,18 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint_in_the_same_ru
 
     params.align.enabled = False
     params.model.projector = "mlp"
-    original = DyGEncModule.on_train_epoch_end
+    def crash_in_second_epoch(self):
+        if self.current_epoch == 1:
+            raise RuntimeError("the machine went away")  # after epoch 1 was checkpointed
 
-    def crash_after_first_epoch(self):
-        original(self)
-        if self.current_epoch == 0:
-            raise KeyboardInterrupt  # the machine goes away after epoch 1 was checkpointed
-
-    monkeypatch.setattr(DyGEncModule, "on_train_epoch_end", crash_after_first_epoch)
-    with pytest.raises(KeyboardInterrupt):
-        run_train(params, prepared, tmp_path / "x")
+    monkeypatch.setattr(DyGEncModule, "on_train_epoch_start", crash_in_second_epoch, raising=False)
+    with pytest.raises(RuntimeError, match="went away"):
+        run_train(params, prepared, tmp_path / "x", align=False)
     state = json.loads((tmp_path / "x" / "ckpt" / "resume.json").read_text())
     assert (tmp_path / "x" / "ckpt" / "last.ckpt").is_file()
-    monkeypatch.setattr(DyGEncModule, "on_train_epoch_end", original)
-    result = run_train(params, prepared, tmp_path / "x")
+    monkeypatch.undo()
+    monkeypatch.chdir(tmp_path)
+    result = run_train(params, prepared, tmp_path / "x", align=False)
     assert result["run_id"] == state["run_id"] and result["epochs"] == 2
     history = mlflow.MlflowClient(params.mlflow.tracking_uri).get_metric_history(result["run_id"], "val/loss")
     assert len(history) == 2  # one per epoch, across both attempts

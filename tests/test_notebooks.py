@@ -59,7 +59,6 @@ def test_notebook_runs_top_to_bottom(name, project, prepared, monkeypatch):
     monkeypatch.setenv("DYGENC_SHARDS", str(prepared["shards"]))
     monkeypatch.setenv("DYGENC_EMBEDDINGS", str(prepared["embeddings"]))
     monkeypatch.setenv("DYGENC_RAW", str(prepared["root"] / "data"))
-    monkeypatch.setenv("MPLBACKEND", "Agg")
     book = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
     NotebookClient(book, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(project)}}).execute()
     outputs = [o for cell in book.cells if cell.cell_type == "code" for o in cell.outputs]

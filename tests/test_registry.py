@@ -68,10 +68,10 @@ def test_champion_moves_only_when_accuracy_beats_it_on_the_same_split(saved_mode
     assert first["promoted"] and first["version"] == 1 and first["reason"] == "no champion yet"
     worse = register(params, str(model_dir), str(eval_json(tmp_path / "e2.json", client, experiment, 0.40)), logs.append)
     assert not worse["promoted"] and worse["champion_accuracy_before"] == 0.50
-    assert client.get_model_version_by_alias("dygenc", "champion").version == "1"
+    assert int(client.get_model_version_by_alias("dygenc", "champion").version) == 1
     better = register(params, str(model_dir), str(eval_json(tmp_path / "e3.json", client, experiment, 0.70)), logs.append)
     assert better["promoted"] and better["champion_version_before"] == 1
-    assert client.get_model_version_by_alias("dygenc", "champion").version == "3"
+    assert int(client.get_model_version_by_alias("dygenc", "champion").version) == 3
     other_split = register(params, str(model_dir), str(eval_json(tmp_path / "e4.json", client, experiment, 0.99, "test")),
                            logs.append)  # fmt: skip
     assert not other_split["promoted"] and "not comparable" in other_split["reason"]
@@ -152,5 +152,5 @@ def test_serving_answers_and_survives_bad_requests(saved_model, store, tmp_path)
     missing = post({"dataframe_records": [{"question": "?"}]})
     assert missing.status_code == 400 and "missing field 'episode'" in missing.text
     good = post({"dataframe_records": [{"episode": json.dumps(episode()), "question": "What is held?"}]})
-    assert good.status_code == 200
+    assert good.status_code == 200, good.text
     assert json.loads(good.text)["predictions"][0]["episode_id"] == "robot-7"

@@ -112,7 +112,7 @@ def _answer(args, params) -> None:
     model = load_registered(args.model, params)
     for obj, where in iter_episode_lines(args.episode):
         record = {"episode": obj, **({"question": args.question} if args.question else {})}
-        for answer in model.predict([record], params={"retrieval": args.retrieval}):
+        for answer in model.predict([record], retrieval=args.retrieval):
             if args.format == "jsonl":
                 print(json.dumps(answer))
             else:

@@ -40,7 +40,24 @@ def _records(model_input: Any) -> list[dict]:
         return [model_input]
     if isinstance(model_input, list):
         return list(model_input)
-    raise MlflowException(f"expected episode records, got {type(model_input).__name__}", INVALID_PARAMETER_VALUE)
+    raise DataError(f"expected episode records, got {type(model_input).__name__}")
+
+
+def answer_records(answerer, model_input: Any, retrieval: bool | None = None) -> list[dict]:
+    """Answers every record; bad records raise :class:`DataError` naming the record and the problem."""
+    out = []
+    for i, record in enumerate(_records(model_input)):
+        episode = record.get("episode") if isinstance(record, dict) else None
+        if isinstance(episode, str):
+            try:
+                episode = json.loads(episode)
+            except json.JSONDecodeError as err:
+                raise DataError(f"record {i}: 'episode' is not valid JSON ({err.msg})") from None
+        if episode is None:
+            raise DataError(f"record {i}: missing field 'episode'")
+        question = record.get("question") if isinstance(record.get("question"), str) else None
+        out += answerer.answer(episode, [question] if question else None, where=f"record {i}", retrieval=retrieval)
+    return out
 
 
 class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
@@ -51,24 +68,11 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
 
         self.answerer = Answerer.from_dir(context.artifacts["model"])
 
-    def predict(self, context, model_input, params: dict | None = None) -> list[dict]:
-        out = []
-        for i, record in enumerate(_records(model_input)):
-            episode = record.get("episode") if isinstance(record, dict) else None
-            if isinstance(episode, str):
-                try:
-                    episode = json.loads(episode)
-                except json.JSONDecodeError as err:
-                    raise MlflowException(f"record {i}: 'episode' is not valid JSON ({err.msg})", INVALID_PARAMETER_VALUE)
-            if episode is None:
-                raise MlflowException(f"record {i}: missing field 'episode'", INVALID_PARAMETER_VALUE)
-            question = record.get("question") if isinstance(record.get("question"), str) else None
-            try:
-                out += self.answerer.answer(episode, [question] if question else None, where=f"record {i}",
-                                            retrieval=(params or {}).get("retrieval"))  # fmt: skip
-            except DataError as err:
-                raise MlflowException(str(err), INVALID_PARAMETER_VALUE) from None
-        return out
+    def predict(self, context, model_input: Any, params: dict | None = None) -> list[dict]:
+        try:
+            return answer_records(self.answerer, model_input, (params or {}).get("retrieval"))
+        except DataError as err:  # the scoring server turns this into a 400 response and keeps serving
+            raise MlflowException(str(err), INVALID_PARAMETER_VALUE) from None
 
 
 def log_pyfunc(model_dir: str | Path, run_id: str, params: Params) -> str:
@@ -88,28 +92,34 @@ def log_pyfunc(model_dir: str | Path, run_id: str, params: Params) -> str:
     return info.model_uri
 
 
-def load_registered(uri: str, params: Params):
+def load_registered(uri: str, params: Params) -> "Predictor":
     """A model to ``predict`` with: a saved model folder, or any MLflow model URI
     (``models:/dygenc@champion``, ``models:/dygenc/3``, ``runs:/<id>/dygenc``)."""
     if Path(uri).is_dir():
-        model = DyGEncPyfunc()
-        model.load_context(type("Context", (), {"artifacts": {"model": uri}})())
-        return _Local(model)
+        from dygenc.inference import Answerer
+
+        answerer = Answerer.from_dir(uri)
+        return Predictor(lambda data, retrieval: answer_records(answerer, data, retrieval))
     mlflow.set_tracking_uri(tracking_uri(params.mlflow))
     try:
-        return mlflow.pyfunc.load_model(uri)
+        model = mlflow.pyfunc.load_model(uri)
     except MlflowException as err:
         raise DataError(f"cannot load model {uri!r} from {tracking_uri(params.mlflow)}: {err.message}") from None
+    return Predictor(lambda data, retrieval: model.predict(data, params={"retrieval": bool(retrieval)}))
 
 
-class _Local:
-    """Gives a model folder the same ``predict(data, params=...)`` call as an MLflow pyfunc."""
+class Predictor:
+    """One ``predict(records, retrieval)`` for a model folder and an MLflow model alike; errors come
+    back as :class:`DataError`."""
 
-    def __init__(self, model: DyGEncPyfunc):
-        self.model = model
+    def __init__(self, predict):
+        self._predict = predict
 
-    def predict(self, data, params: dict | None = None):
-        return self.model.predict(None, data, params)
+    def predict(self, data, retrieval: bool | None = None) -> list[dict]:
+        try:
+            return self._predict(data, retrieval)
+        except MlflowException as err:
+            raise DataError(err.message) from None
 
 
 def _requirements() -> list[str]:

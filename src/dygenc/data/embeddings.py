@@ -11,6 +11,7 @@ import importlib.util
 import json
 import os
 import sqlite3
+import threading
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -67,7 +68,9 @@ class EmbeddingCache:
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._db = sqlite3.connect(self.path)
+        # a serving process answers from several threads; other processes may share the file
+        self._db = sqlite3.connect(self.path, timeout=60, check_same_thread=False)
+        self._lock = threading.Lock()
         self._db.execute(
             "CREATE TABLE IF NOT EXISTS embeddings ("
             " encoder TEXT NOT NULL, text TEXT NOT NULL, vector BLOB NOT NULL,"
@@ -77,18 +80,19 @@ class EmbeddingCache:
     def get(self, encoder: str, texts: Sequence[str]) -> dict[str, np.ndarray]:
         found: dict[str, np.ndarray] = {}
         unique = list(dict.fromkeys(texts))
-        for start in range(0, len(unique), 500):
-            chunk = unique[start : start + 500]
-            rows = self._db.execute(
-                f"SELECT text, vector FROM embeddings WHERE encoder = ? AND text IN ({','.join('?' * len(chunk))})",
-                [encoder, *chunk],
-            )
-            for text, blob in rows:
-                found[text] = np.frombuffer(blob, dtype=np.float32)
+        with self._lock:
+            for start in range(0, len(unique), 500):
+                chunk = unique[start : start + 500]
+                rows = self._db.execute(
+                    f"SELECT text, vector FROM embeddings WHERE encoder = ? AND text IN ({','.join('?' * len(chunk))})",
+                    [encoder, *chunk],
+                ).fetchall()
+                for text, blob in rows:
+                    found[text] = np.frombuffer(blob, dtype=np.float32)
         return found
 
     def put(self, encoder: str, texts: Sequence[str], vectors: np.ndarray) -> None:
-        with self._db:
+        with self._lock, self._db:
             self._db.executemany(
                 "INSERT OR REPLACE INTO embeddings (encoder, text, vector) VALUES (?, ?, ?)",
                 [(encoder, t, np.ascontiguousarray(v, dtype=np.float32).tobytes()) for t, v in zip(texts, vectors)],

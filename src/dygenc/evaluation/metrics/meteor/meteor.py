@@ -50,9 +50,9 @@ class Meteor(evaluate.Metric):
             citation="Banerjee and Lavie, METEOR, ACL Workshop 2005",
             inputs_description=_KWARGS,
             features=[
+                datasets.Features({"predictions": datasets.Value("string"), "references": datasets.Value("string")}),
                 datasets.Features({"predictions": datasets.Value("string"),
                                    "references": datasets.Sequence(datasets.Value("string"))}),
-                datasets.Features({"predictions": datasets.Value("string"), "references": datasets.Value("string")}),
             ],
         )
 
