@@ -19,7 +19,7 @@ def _sample(args, params) -> None:
 
     cfg = params.sample
     sizes = {"train": args.train_questions or cfg.train_questions, "val": args.val_questions or cfg.val_questions}
-    written = write_sample(args.dir, args.seed if args.seed is not None else cfg.seed, sizes)
+    written = write_sample(args.dir, args.seed if args.seed is not None else cfg.seed, sizes, cfg.questions_per_type)
     print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in written.items())} to {args.dir}")
 
 

@@ -53,6 +53,7 @@ def _datamodule(params: Params, shards: str, embeddings: str, batch_size: int) -
         shuffle_buffer=params.train.shuffle_buffer,
         seed=params.train.seed,
         num_workers=params.train.num_workers,
+        flip_pe_signs=params.train.flip_pe_signs,
     )
     dm.setup()
     return dm

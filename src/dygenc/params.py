@@ -34,6 +34,7 @@ class SampleParams:
     seed: int = 7
     train_questions: int = 2000
     val_questions: int = 400
+    questions_per_type: int = 2  # at most this many questions of each type per episode
 
 
 @dataclass
@@ -136,6 +137,7 @@ class TrainParams:
     precision: str = "auto"
     seed: int = 0
     shuffle_buffer: int = 2000
+    flip_pe_signs: bool = False  # random Laplacian-PE signs per graph while training (both stages)
     val_accuracy_questions: int = 64  # quick greedy accuracy on a fixed validation subset per epoch
     num_workers: int = 0
     accelerator: str = "auto"

@@ -74,13 +74,15 @@ class GraphCollator:
     """QuestionSamples -> :class:`GraphBatch`, looking every label up in the embedding table.
 
     Sequences longer than ``max_graphs`` are refused here, with the question named, rather than
-    running out of memory later.
+    running out of memory later. ``flip_pe_signs`` (training) flips each graph's Laplacian
+    eigenvectors by random signs, which are arbitrary (Dwivedi et al.).
     """
 
-    def __init__(self, table: LabelTable, max_graphs: int, with_text: bool = False):
+    def __init__(self, table: LabelTable, max_graphs: int, with_text: bool = False, flip_pe_signs: bool = False):
         self.table = table
         self.max_graphs = max_graphs
         self.with_text = with_text
+        self.flip_pe_signs = flip_pe_signs
 
     def __call__(self, samples: list[QuestionSample]) -> GraphBatch:
         node_rows, edge_rows, pes, edges, node_graph = [], [], [], [], []
@@ -101,7 +103,7 @@ class GraphCollator:
                 t_norm.append(t)
                 node_rows += self._rows(graph.nodes, sample)
                 node_graph += [g] * len(graph.nodes)
-                pes.append(pe)
+                pes.append(pe * np.random.choice((-1.0, 1.0), pe.shape[1]).astype(np.float32) if self.flip_pe_signs else pe)
                 edge_rows += self._rows([label for _, _, label in graph.edges], sample)
                 edges += [(s + offset, d + offset) for s, d, _ in graph.edges]
                 offset += len(graph.nodes)

@@ -32,6 +32,7 @@ class DyGEncDataModule(L.LightningDataModule):
         shuffle_buffer: int = 2000,
         seed: int = 0,
         num_workers: int = 0,
+        flip_pe_signs: bool = False,
     ) -> None:
         super().__init__()
         self.shards = str(shards).rstrip("/")
@@ -44,13 +45,16 @@ class DyGEncDataModule(L.LightningDataModule):
         self.shuffle_buffer = shuffle_buffer
         self.seed = seed
         self.num_workers = num_workers
+        self.flip_pe_signs = flip_pe_signs
         self.table: LabelTable | None = None
         self.collate: GraphCollator | None = None
+        self.train_collate: GraphCollator | None = None
 
     def setup(self, stage: str | None = None) -> None:
         if self.table is None:
             self.table = LabelTable.load(self.embeddings)
             self.collate = GraphCollator(self.table, self.max_graphs, self.with_text)
+            self.train_collate = GraphCollator(self.table, self.max_graphs, self.with_text, self.flip_pe_signs)
 
     @functools.cached_property
     def feature_dim(self) -> int:
@@ -62,18 +66,15 @@ class DyGEncDataModule(L.LightningDataModule):
     def stream(self, split: str, shuffle: int = 0, epoch: int = 0) -> QuestionStream:
         return QuestionStream(f"{self.shards}/{split}", shuffle=shuffle, seed=self.seed + epoch)
 
-    def _loader(self, dataset) -> DataLoader:
-        return DataLoader(
-            dataset, batch_size=self.batch_size, collate_fn=self.collate, num_workers=self.num_workers,
-            persistent_workers=False,
-        )  # fmt: skip
+    def _loader(self, dataset, collate) -> DataLoader:
+        return DataLoader(dataset, batch_size=self.batch_size, collate_fn=collate, num_workers=self.num_workers)
 
     def train_dataloader(self) -> DataLoader:
         epoch = self.trainer.current_epoch if self.trainer is not None else 0
-        return self._loader(self.stream(self.train_split, self.shuffle_buffer, epoch))
+        return self._loader(self.stream(self.train_split, self.shuffle_buffer, epoch), self.train_collate)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader(self.stream(self.val_split))
+        return self._loader(self.stream(self.val_split), self.collate)
 
     def questions(self, split: str, limit: int | None = None) -> list[QuestionSample]:
         """The first ``limit`` questions of a split, in shard order (a fixed subset)."""

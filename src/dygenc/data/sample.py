@@ -413,8 +413,9 @@ def generate_split(
     return records
 
 
-def write_sample(out: str | Path, seed: int, split_sizes: dict[str, int]) -> dict[str, int]:
-    """Writes ``STAR_{split}.json`` and ``mapping_annotations/`` into ``out`` (replaced atomically)."""
+def write_sample(out: str | Path, seed: int, split_sizes: dict[str, int], per_type: int = 2) -> dict[str, int]:
+    """Writes ``STAR_{split}.json`` and ``mapping_annotations/`` into ``out`` (replaced atomically);
+    each episode gets at most ``per_type`` questions of each type."""
     rng = random.Random(seed)
     writer = StarWriter()
     taken: set[str] = set()
@@ -425,7 +426,7 @@ def write_sample(out: str | Path, seed: int, split_sizes: dict[str, int]) -> dic
         for name, text in writer.mapping_files().items():
             (mapping / name).write_text(text, encoding="utf-8")
         for split, n in split_sizes.items():
-            records = generate_split(n, rng, writer, taken)
+            records = generate_split(n, rng, writer, taken, per_type)
             (tmp / f"STAR_{split}.json").write_text(json.dumps(records), encoding="utf-8")
             sizes[split] = len(records)
     return sizes
