@@ -35,8 +35,6 @@ model:
     heads: 4
     hidden_dim: 384
     dropout: 0.1
-    norm: batch                 # batch (paper) | layer | none
-    reverse_edges: false        # also pass messages object -> person
     pooling: mean               # mean (paper) | attention
   qformer:
     layers: 2

@@ -48,21 +48,8 @@ def prepare_sample(root: Path) -> tuple[Path, Path]:
 
 def naive_loss(model, batch):
     """The textbook step: the LLM's own loss, which projects every position onto the vocabulary."""
-    import torch
-
-    soft, counts = model.soft_tokens(batch)
-    prompts = model.encode_prompts(batch, counts, with_answers=True)
-    width = max(len(p.input_ids) + len(p.answer_ids) for p in prompts)
-    ids = torch.full((len(prompts), width), model.prompts.filler, dtype=torch.long)
-    labels = torch.full((len(prompts), width), -100, dtype=torch.long)
-    mask = torch.zeros((len(prompts), width), dtype=torch.long)
-    for b, p in enumerate(prompts):
-        sequence = p.input_ids + p.answer_ids
-        ids[b, : len(sequence)] = torch.tensor(sequence)
-        labels[b, len(p.input_ids) : len(sequence)] = torch.tensor(p.answer_ids)
-        mask[b, : len(sequence)] = 1
-    embeds = model._embed(ids, prompts, [0] * len(prompts), soft)
-    return model.llm(inputs_embeds=embeds, attention_mask=mask, labels=labels).loss
+    embeds, mask, targets = model.training_inputs(batch)
+    return model.llm(inputs_embeds=embeds, attention_mask=mask, labels=targets).loss
 
 
 def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:

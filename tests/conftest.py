@@ -112,3 +112,19 @@ def tiny_params(tiny_llm_dir):
                   "qformer": {"heads": 2, "ffn_mult": 2, "question_aware": True}},
         "train": {"precision": "32-true"},
     })  # fmt: skip
+
+
+def save_untrained_model(out, params, prepared):
+    """Builds the model ``params`` describe (freshly initialized) and saves it as the train stage does."""
+    import torch
+
+    from dygenc.data.datamodule import DyGEncDataModule
+    from dygenc.model.checkpoint import build_model, save_model
+
+    dm = DyGEncDataModule(prepared["shards"], prepared["embeddings"], batch_size=4, max_graphs=256)
+    dm.setup()
+    torch.manual_seed(0)
+    model = build_model(params.model, dm.feature_dim, dm.table.dim)
+    save_model(out, model, {"feature_dim": dm.feature_dim, "question_dim": dm.table.dim,
+                            "text_encoder": "sentence-transformers/all-MiniLM-L6-v2", "lap_pe_k": 4})  # fmt: skip
+    return out

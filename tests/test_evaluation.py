@@ -1,7 +1,6 @@
 import json
 
 import pytest
-import torch
 
 from dygenc.data.graphs import Graph, answer_matches
 from dygenc.evaluation.metrics import accuracy_by_type, agqa_table, mark, star_table, text_metrics
@@ -92,18 +91,12 @@ def test_shuffled_graphs_never_pair_a_question_with_its_own_episode(prepared):
 
 
 def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_params, tmp_path, monkeypatch):
-    from dygenc.data.datamodule import DyGEncDataModule
+    from conftest import save_untrained_model
     from dygenc.evaluation.stage import evaluate_stage
-    from dygenc.model.checkpoint import build_model, save_model
 
     monkeypatch.chdir(tmp_path)
     tiny_params.mlflow.tracking_uri = f"sqlite:///{tmp_path}/mlflow.db"
-    dm = DyGEncDataModule(prepared["shards"], prepared["embeddings"], batch_size=8, max_graphs=256)
-    dm.setup()
-    torch.manual_seed(0)
-    model = build_model(tiny_params.model, dm.feature_dim, dm.table.dim)
-    save_model(tmp_path / "model", model, {"feature_dim": dm.feature_dim, "question_dim": dm.table.dim,
-                                          "text_encoder": "sentence-transformers/all-MiniLM-L6-v2", "lap_pe_k": 4})  # fmt: skip
+    save_untrained_model(tmp_path / "model", tiny_params, prepared)
     tiny_params.evaluate.max_new_tokens = 3
     result = evaluate_stage(tiny_params, str(tmp_path / "model"), str(prepared["shards"]), str(prepared["embeddings"]),
                             str(tmp_path / "eval"), str(tmp_path / "metrics" / "eval.json"), str(tmp_path / "plots"),

@@ -38,7 +38,7 @@ def test_component_shapes():
     edge_index = torch.tensor([[0, 0, 1, 4, 5], [1, 2, 2, 3, 6]])
     batch = torch.tensor([0, 0, 0, 1, 1, 2, 2])
     for pooling in ("mean", "attention"):
-        gnn = GraphTransformer(12, 16, 8, layers=3, heads=2, pooling=pooling, reverse_edges=True).eval()
+        gnn = GraphTransformer(12, 16, 8, layers=3, heads=2, pooling=pooling).eval()
         assert gnn(x, edge_index, edge_attr, batch, num_graphs=3).shape == (3, 8)
     tokens, t = torch.randn(2, 5, 8), torch.rand(2, 5)
     for kind in ("none", "rope", "ape", "te"):

@@ -3,7 +3,6 @@ from pathlib import Path
 
 import nbformat
 import pytest
-import torch
 from nbclient import NotebookClient
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
@@ -23,8 +22,7 @@ def project(prepared, tmp_path_factory, tiny_llm_dir):
     """A tiny project folder: params, a saved model, and two train runs in an MLflow store."""
     import mlflow
 
-    from dygenc.data.datamodule import DyGEncDataModule
-    from dygenc.model.checkpoint import build_model, save_model
+    from conftest import save_untrained_model
     from dygenc.params import from_dict
 
     root = tmp_path_factory.mktemp("project")
@@ -32,12 +30,7 @@ def project(prepared, tmp_path_factory, tiny_llm_dir):
     params = from_dict({"model": {"llm": str(tiny_llm_dir), "graph_dim": 32, "num_query_tokens": 2,
                                   "gnn": {"layers": 2, "heads": 2, "hidden_dim": 32},
                                   "qformer": {"heads": 2, "ffn_mult": 2, "question_aware": True}}})  # fmt: skip
-    dm = DyGEncDataModule(prepared["shards"], prepared["embeddings"], batch_size=4, max_graphs=256)
-    dm.setup()
-    torch.manual_seed(0)
-    model = build_model(params.model, dm.feature_dim, dm.table.dim)
-    save_model(root / "model", model, {"feature_dim": dm.feature_dim, "question_dim": dm.table.dim,
-                                       "text_encoder": "sentence-transformers/all-MiniLM-L6-v2", "lap_pe_k": 4})  # fmt: skip
+    save_untrained_model(root / "model", params, prepared)
     client = mlflow.MlflowClient(f"sqlite:///{root}/mlflow.db")
     experiment = client.create_experiment("dygenc", artifact_location=(root / "mlartifacts").as_uri())
     for variant, accuracy in (("rope", 0.7), ("te", 0.6)):

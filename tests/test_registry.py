@@ -1,7 +1,6 @@
 import json
 
 import pytest
-import torch
 
 from dygenc.cli import main
 
@@ -9,22 +8,14 @@ from dygenc.cli import main
 @pytest.fixture(scope="module")
 def saved_model(prepared, tmp_path_factory, tiny_llm_dir):
     """A tiny (untrained) DyGEnc saved like the train stage does."""
-    from dygenc.data.datamodule import DyGEncDataModule
-    from dygenc.model.checkpoint import build_model, save_model
+    from conftest import save_untrained_model
     from dygenc.params import from_dict
 
     params = from_dict({
         "model": {"llm": str(tiny_llm_dir), "graph_dim": 32, "num_query_tokens": 1, "max_graphs": 8,
                   "gnn": {"layers": 2, "heads": 2, "hidden_dim": 32}, "qformer": {"heads": 2, "ffn_mult": 2}},
     })  # fmt: skip
-    dm = DyGEncDataModule(prepared["shards"], prepared["embeddings"], batch_size=4, max_graphs=256)
-    dm.setup()
-    torch.manual_seed(0)
-    model = build_model(params.model, dm.feature_dim, dm.table.dim)
-    out = tmp_path_factory.mktemp("saved") / "model"
-    save_model(out, model, {"feature_dim": dm.feature_dim, "question_dim": dm.table.dim,
-                            "text_encoder": "sentence-transformers/all-MiniLM-L6-v2", "lap_pe_k": 4})  # fmt: skip
-    return out, params
+    return save_untrained_model(tmp_path_factory.mktemp("saved") / "model", params, prepared), params
 
 
 @pytest.fixture

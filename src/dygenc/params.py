@@ -17,8 +17,7 @@ import yaml
 
 VARIANTS = ("dygenc", "full_text", "zero_shot", "question_only")
 TEMPORAL_ENCODINGS = ("none", "rope", "ape", "te")
-GNN_NORMS = ("batch", "layer", "none")
-POOLINGS = ("mean", "attention", "none")
+POOLINGS = ("mean", "attention")
 DATASETS = ("star", "agqa", "episodes")
 PRECISIONS = ("auto", "32-true", "bf16-mixed", "16-mixed")
 ATTENTION = ("auto", "eager", "sdpa", "flash_attention_2")
@@ -61,10 +60,7 @@ class GNNParams:
     heads: int = 4
     hidden_dim: int = 384
     dropout: float = 0.1
-    norm: str = "batch"
-    reverse_edges: bool = False
     pooling: str = "mean"
-    input_skip: bool = False  # add each node's own (linearly mapped) input to its output
 
 
 @dataclass
@@ -190,7 +186,6 @@ class Params:
         _choice("prepare.dataset", self.prepare.dataset, DATASETS)
         _choice("model.variant", self.model.variant, VARIANTS)
         _choice("model.temporal_encoding", self.model.temporal_encoding, TEMPORAL_ENCODINGS)
-        _choice("model.gnn.norm", self.model.gnn.norm, GNN_NORMS)
         _choice("model.gnn.pooling", self.model.gnn.pooling, POOLINGS)
         _choice("model.attn_implementation", self.model.attn_implementation, ATTENTION)
         _choice("model.projector", self.model.projector, PROJECTORS)

@@ -31,8 +31,7 @@ class GraphPath(nn.Module):
         super().__init__()
         g = cfg.gnn
         self.encoder = GraphTransformer(
-            feature_dim, g.hidden_dim, cfg.graph_dim, g.layers, g.heads, g.dropout, g.norm, g.reverse_edges, g.pooling,
-            g.input_skip,
+            feature_dim, g.hidden_dim, cfg.graph_dim, g.layers, g.heads, g.dropout, g.pooling
         )
         self.temporal = build_temporal_encoding(cfg.temporal_encoding, cfg.graph_dim)
         q = cfg.qformer
@@ -44,23 +43,14 @@ class GraphPath(nn.Module):
         )
 
     def graph_tokens(self, batch: GraphBatch) -> tuple[Tensor, Tensor]:
-        """-> tokens [B, m, d] (one per graph, or one per node with pooling "none"; time-encoded, zero
-        at padding) and the padding mask [B, m]."""
-        h = self.encoder(batch.x, batch.edge_index, batch.edge_attr, batch.node_graph, batch.num_graphs)
-        if h.shape[0] == batch.num_graphs:  # [G, d]: one token per graph
-            question, slot, time, lengths = batch.graph_question, batch.graph_slot, batch.t_norm, batch.seq_lens
-        else:  # [N, d]: one token per node, in graph order, each with its frame's time
-            question = batch.graph_question[batch.node_graph]
-            lengths = torch.bincount(question, minlength=batch.size)
-            starts = torch.cumsum(lengths, 0) - lengths
-            slot = torch.arange(h.shape[0], device=h.device) - starts[question]
-            time = batch.t_norm[batch.node_graph]
-        m = int(lengths.max())
+        """-> tokens [B, m, d] (one per graph, time-encoded, zero at padding) and padding mask [B, m]."""
+        h = self.encoder(batch.x, batch.edge_index, batch.edge_attr, batch.node_graph, batch.num_graphs)  # [G, d]
+        m = int(batch.seq_lens.max())
         tokens = h.new_zeros(batch.size, m, h.shape[1])
-        tokens[question, slot] = h
+        tokens[batch.graph_question, batch.graph_slot] = h
         t = batch.t_norm.new_zeros(batch.size, m)
-        t[question, slot] = time
-        padding = torch.arange(m, device=h.device)[None, :] >= lengths[:, None]
+        t[batch.graph_question, batch.graph_slot] = batch.t_norm
+        padding = torch.arange(m, device=h.device)[None, :] >= batch.seq_lens[:, None]
         tokens = self.temporal(tokens, t).masked_fill(padding.unsqueeze(-1), 0.0)
         return tokens, padding
 
@@ -141,14 +131,13 @@ class DyGEnc(nn.Module):
         return self.soft_tokens(batch) if self.graph_path is not None else (None, None)
 
     # -- training -----------------------------------------------------------------------------
-    def loss(self, batch: GraphBatch) -> Tensor:
-        """Mean cross-entropy over answer tokens (right-padded sequences)."""
+    def training_inputs(self, batch: GraphBatch) -> tuple[Tensor, Tensor, Tensor]:
+        """Right-padded prompt + answer sequences -> (input embeddings [B, T, d_llm], attention mask
+        [B, T], targets [B, T] holding the answer tokens and -100 elsewhere)."""
         soft, counts = self._soft(batch)
         prompts = self.encode_prompts(batch, counts, with_answers=True)
-        pad = self.prompts.filler
-        lengths = [len(p.input_ids) + len(p.answer_ids) for p in prompts]
-        width = max(lengths)
-        ids = torch.full((len(prompts), width), pad, dtype=torch.long)
+        width = max(len(p.input_ids) + len(p.answer_ids) for p in prompts)
+        ids = torch.full((len(prompts), width), self.prompts.filler, dtype=torch.long)
         targets = torch.full((len(prompts), width), -100, dtype=torch.long)
         mask = torch.zeros((len(prompts), width), dtype=torch.long)
         for b, p in enumerate(prompts):
@@ -157,8 +146,12 @@ class DyGEnc(nn.Module):
             targets[b, len(p.input_ids) : len(sequence)] = torch.tensor(p.answer_ids)
             mask[b, : len(sequence)] = 1
         device = batch.x.device
-        ids, targets, mask = ids.to(device), targets.to(device), mask.to(device)
-        embeds = self._embed(ids, prompts, [0] * len(prompts), soft)
+        embeds = self._embed(ids.to(device), prompts, [0] * len(prompts), soft)
+        return embeds, mask.to(device), targets.to(device)
+
+    def loss(self, batch: GraphBatch) -> Tensor:
+        """Mean cross-entropy over the answer tokens, projecting to the vocabulary there only."""
+        embeds, mask, targets = self.training_inputs(batch)
         base = self.llm.get_base_model() if hasattr(self.llm, "get_base_model") else self.llm
         hidden = base.get_decoder()(inputs_embeds=embeds, attention_mask=mask).last_hidden_state  # [B, T, d]
         predict = targets[:, 1:] != -100  # position p predicts token p + 1
@@ -204,11 +197,6 @@ class DyGEnc(nn.Module):
         if self.graph_path is None:
             mine = full if self.cfg.graph_text_in_prompt else [0] * batch.size
         else:
-            if self.cfg.sequence_encoder:
-                counts = [self.cfg.num_query_tokens] * batch.size
-            elif self.cfg.gnn.pooling == "none":
-                counts = torch.bincount(batch.graph_question[batch.node_graph], minlength=batch.size).tolist()
-            else:
-                counts = batch.seq_lens.tolist()
-            mine = [n + 2 for n in counts]  # + <graph> and </graph>
+            n = self.cfg.num_query_tokens if self.cfg.sequence_encoder else None
+            mine = [(n or int(m)) + 2 for m in batch.seq_lens.tolist()]  # + <graph> and </graph>
         return mine, full
