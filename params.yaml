@@ -5,6 +5,7 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
   seed: 7
   train_questions: 2000
   val_questions: 400
+  questions_per_type: 2         # at most this many questions of each type per episode
 
 prepare:
   dataset: star         # star | agqa | episodes
@@ -28,8 +29,10 @@ model:
   num_query_tokens: 1
   graph_dim: 384
   max_graphs: 256               # longest graph sequence accepted at load time
-  system_prompt: Answer the question about the scene in a few words.
+  system_prompt: Answer briefly.   # short: every prompt token costs training time
   attn_implementation: auto     # auto: eager on CPU, sdpa on GPU
+  projector: mlp                # mlp (paper) | aligned (starts in the LLM's embedding space; needs align)
+  prompt_choices: false         # list the answer choices in the prompt (paper: no)
   gnn:
     layers: 3
     heads: 4
@@ -61,7 +64,8 @@ train:
   batch_size: 32
   micro_batch_size: 32
   lr: 0.0002                    # LoRA and the graph special tokens (paper: 2e-5 on 60k questions)
-  graph_lr: 0.0001              # graph path and projector
+  graph_lr: 0.0001              # graph path (GNN, temporal encoding, Q-Former)
+  projector_lr: null            # projector (null: graph_lr)
   weight_decay: 0.05
   betas: [0.9, 0.95]
   warmup_epochs: 1.0
@@ -70,7 +74,9 @@ train:
   precision: auto               # bf16-mixed where the CPU/GPU supports it
   seed: 0
   shuffle_buffer: 2000
+  flip_pe_signs: false          # random Laplacian-PE signs per graph while training
   val_accuracy_questions: 64
+  limit_train_batches: 1.0      # fraction of each epoch (costly variants)
   num_workers: 0
   accelerator: auto
   devices: auto
@@ -78,6 +84,7 @@ train:
 
 evaluate:
   split: val
+  limit_questions: null         # evaluate on the first N questions only (costly variants)
   batch_size: 32
   max_new_tokens: 20
   shuffle_seed: 0

@@ -21,8 +21,11 @@ from dygenc.tracking import tracking_uri
 
 _NO_GRAPH = {"model.temporal_encoding": "none", "model.sequence_encoder": False, "model.qformer.question_aware": False,
              "align.enabled": False, "model.projector": "mlp"}  # fmt: skip
-_PAPER = {"align.enabled": False, "model.qformer.question_aware": False, "model.projector": "mlp",
-          "model.gnn.pooling": "mean"}  # fmt: skip
+# The paper's architecture and recipe: no stage 1, question-agnostic queries, mean pooling, an MLP
+# projector, one learning rate of 2e-5 and a warm-up epoch.
+_PAPER = {"align.enabled": False, "model.qformer.question_aware": False, "model.gnn.pooling": "mean",
+          "model.projector": "mlp", "train.lr": 2e-5, "train.graph_lr": 2e-5, "train.projector_lr": None,
+          "train.warmup_epochs": 1.0}  # fmt: skip
 
 GRIDS: dict[str, dict[str, dict]] = {
     # paper Table I: temporal encoding at k = 1
@@ -39,16 +42,17 @@ GRIDS: dict[str, dict[str, dict]] = {
         "GE+TE+SE": {"model.temporal_encoding": "rope", "model.sequence_encoder": True},
         "question_only": {"model.variant": "question_only", **_NO_GRAPH},
     },
-    # what makes the graph path learn on a small sample: the paper's recipe, then each mechanism
+    # what makes the graph path learn from a small sample: each mechanism switched off in turn
     "learning": {
+        "default": {},
+        "no stage 1": {"align.enabled": False, "model.projector": "mlp"},
+        "mlp projector": {"model.projector": "mlp"},
+        "question-agnostic queries": {"model.qformer.question_aware": False},
+        "mean pooling": {"model.gnn.pooling": "mean"},
         "paper": dict(_PAPER),
-        "question_aware": {**_PAPER, "model.qformer.question_aware": True},
-        "align": {**_PAPER, "align.enabled": True},
-        "align+question_aware": {**_PAPER, "align.enabled": True, "model.qformer.question_aware": True},
-        "align+question_aware+attention_pool": {**_PAPER, "align.enabled": True,
-                                                "model.qformer.question_aware": True, "model.gnn.pooling": "attention"},
-        "all (default)": {},
     },
+    # whole recipes: the paper's, for comparison
+    "profiles": {"paper": dict(_PAPER)},
 }
 
 
@@ -73,10 +77,18 @@ def variant_params(base: Params, overrides: dict) -> Params:
     return from_dict(values)
 
 
-def experiment_commands(name: str, base: Params, extra: dict, queue: bool) -> list[list[str]]:
-    """One ``dvc exp run`` per variant, every variant validated first."""
+def experiment_commands(
+    name: str, base: Params, extra: dict, queue: bool, only: list[str] | None = None
+) -> list[list[str]]:
+    """One ``dvc exp run`` per variant (or the ``only`` ones), every variant validated first."""
+    variants = grid(name)
+    unknown = sorted(set(only or []) - set(variants))
+    if unknown:
+        raise ParamsError(f"grid {name} has no variant {unknown[0]!r}; choose from: {', '.join(variants)}")
     commands = []
-    for variant, overrides in grid(name).items():
+    for variant, overrides in variants.items():
+        if only and variant not in only:
+            continue
         settings = {**extra, **overrides, "mlflow.tags.ablation": name, "mlflow.tags.variant": variant,
                     "mlflow.run_name": f"{name}/{variant}", "mlflow.tracking_uri": tracking_uri(base.mlflow)}  # fmt: skip
         try:
@@ -94,8 +106,8 @@ def _exp_name(grid_name: str, variant: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "-" for c in f"{grid_name}-{variant}").strip("-").lower()
 
 
-def run_grid(name: str, base: Params, extra: dict, queue: bool, dry_run: bool, log=print) -> None:
-    commands = experiment_commands(name, base, extra, queue)
+def run_grid(name: str, base: Params, extra: dict, queue: bool, dry_run: bool, only=None, log=print) -> None:
+    commands = experiment_commands(name, base, extra, queue, only)
     for command in commands:
         log(shlex.join(command))
         if not dry_run:

@@ -140,7 +140,7 @@ def _grid(args, params) -> None:
         for item in args.set or []:
             key, _, value = item.partition("=")
             extra[key] = yaml.safe_load(value)
-        run_grid(args.name, params, extra, queue=args.queue, dry_run=args.dry_run)
+        run_grid(args.name, params, extra, queue=args.queue, dry_run=args.dry_run, only=args.only)
     else:
         print(write_table(args.name, params, args.out), end="")
 
@@ -245,10 +245,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("grid", help="the paper's ablation grids as DVC experiments, and their results table")
     p.add_argument("action", choices=("run", "table"))
-    p.add_argument("name", help="temporal | query_tokens | components | learning")
+    p.add_argument("name", help="temporal | query_tokens | components | learning | profiles")
     p.add_argument("-S", "--set", action="append", help="extra override for every variant, e.g. -S train.epochs=1")
     p.add_argument("--queue", action="store_true", help="queue the experiments (then: dvc exp run --run-all)")
     p.add_argument("--dry-run", action="store_true", help="print the dvc commands only")
+    p.add_argument("--only", action="append", help="run only this variant (repeatable)")
     p.add_argument("--out", type=Path, help="table: also write it to this markdown file")
     p.set_defaults(run=_grid)
 

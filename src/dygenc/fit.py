@@ -73,6 +73,7 @@ def _trainer(params: Params, epochs: int, logger, callbacks, accumulate: int = 1
         logger=logger,
         callbacks=[*callbacks, TQDMProgressBar(refresh_rate=1 if sys.stderr.isatty() else 10)],
         reload_dataloaders_every_n_epochs=1,
+        limit_train_batches=t.limit_train_batches,
         log_every_n_steps=1,
         num_sanity_val_steps=0,
         enable_model_summary=False,

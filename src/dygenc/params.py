@@ -89,9 +89,10 @@ class ModelParams:
     num_query_tokens: int = 1
     graph_dim: int = 384
     max_graphs: int = 256  # longest graph sequence the model accepts
-    system_prompt: str = "Answer the question about the scene in a few words."
+    system_prompt: str = "Answer briefly."
     attn_implementation: str = "auto"  # auto: eager on CPU (faster for short prompts), sdpa on GPU
     projector: str = "mlp"  # mlp (the paper) | aligned (starts in the LLM's embedding space; needs align)
+    prompt_choices: bool = False  # list the question's answer choices in the prompt (the paper: no)
     gnn: GNNParams = field(default_factory=GNNParams)
     qformer: QFormerParams = field(default_factory=QFormerParams)
     lora: LoRAParams = field(default_factory=LoRAParams)
@@ -135,6 +136,7 @@ class TrainParams:
     shuffle_buffer: int = 2000
     flip_pe_signs: bool = False  # random Laplacian-PE signs per graph while training (both stages)
     val_accuracy_questions: int = 64  # quick greedy accuracy on a fixed validation subset per epoch
+    limit_train_batches: float = 1.0  # fraction of each epoch to train on (for costly variants)
     num_workers: int = 0
     accelerator: str = "auto"
     devices: str | int = "auto"
@@ -152,6 +154,7 @@ class RetrievalParams:
 @dataclass
 class EvaluateParams:
     split: str = "val"
+    limit_questions: int | None = None  # evaluate on the first N questions only (costly variants)
     batch_size: int = 32
     max_new_tokens: int = 20
     shuffle_seed: int = 0

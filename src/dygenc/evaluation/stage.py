@@ -80,7 +80,7 @@ def evaluate_stage(
     dm = DyGEncDataModule(shards, embeddings, cfg.batch_size, params.model.max_graphs, with_text=True,
                           train_split=cfg.split, val_split=cfg.split)  # fmt: skip
     dm.setup()
-    samples = dm.questions(cfg.split)
+    samples = dm.questions(cfg.split, cfg.limit_questions)
     retrieval_stats = RetrievalStats()
     retrieved = [retrieve(s, dm.table, params.retrieval, retrieval_stats) for s in samples] if (
         params.retrieval.enabled or cfg.compare_retrieval) else None  # fmt: skip

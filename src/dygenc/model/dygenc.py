@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from dygenc.data.batch import GraphBatch
 from dygenc.model.graph_encoder import GraphTransformer
-from dygenc.model.llm import EncodedPrompt, PromptBuilder
+from dygenc.model.llm import EncodedPrompt, PromptBuilder, with_choices
 from dygenc.model.projector import Projector
 from dygenc.model.qformer import QFormer
 from dygenc.model.temporal import build_temporal_encoding
@@ -106,7 +106,7 @@ class DyGEnc(nn.Module):
         text = self.cfg.graph_text_in_prompt
         return [
             self.prompts.encode(
-                question,
+                with_choices(question, batch.meta[i].get("choices")) if self.cfg.prompt_choices else question,
                 num_soft_tokens=counts[i] if counts else 0,
                 graph_text=batch.graph_texts[i] if text else None,
                 answer=(batch.answers[i] or "") if with_answers else None,

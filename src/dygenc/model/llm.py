@@ -117,6 +117,11 @@ def text_to_embedding_map(texts: list[str], text_vectors: torch.Tensor, llm: nn.
     return solution[:-1], solution[-1]
 
 
+def with_choices(question: str, choices: list[str] | None) -> str:
+    """The question followed by its answer choices, when it has any (multiple-choice prompting)."""
+    return f"{question} Choices: {'; '.join(choices)}." if choices else question
+
+
 @dataclass
 class EncodedPrompt:
     """Token ids of one prompt; ``soft_slots`` are the positions the soft graph tokens fill."""
