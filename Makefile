@@ -6,7 +6,7 @@ export DVC_NO_ANALYTICS := 1
 export HF_HUB_DISABLE_TELEMETRY := 1
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: demo test install install-dev sample repro ui clean
+.PHONY: demo test install install-dev wordnet sample repro ui clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -19,9 +19,15 @@ $(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -e ".[dev]"
 	touch $@ $(VENV)/.installed
 
-install: $(VENV)/.installed
+# WordNet for METEOR, from Debian's packages (not on PyPI in a form NLTK reads offline).
+$(VENV)/share/wordnet/lexnames: tools/install-wordnet.sh | $(BIN)/python
+	bash tools/install-wordnet.sh $(VENV)/share/wordnet
 
-install-dev: $(VENV)/.installed-dev
+wordnet: $(VENV)/share/wordnet/lexnames
+
+install: $(VENV)/.installed wordnet
+
+install-dev: $(VENV)/.installed-dev wordnet
 
 sample: install
 	$(BIN)/dygenc sample data

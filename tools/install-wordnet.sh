@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Puts WordNet 3.0 (for METEOR) into DEST: copied from /usr/share/wordnet when Debian's
 # wordnet-base is installed, else unpacked from the wordnet-base and wordnet-sense-index packages
-# fetched with `apt-get download` (no root needed). NLTK also wants `lexnames`, the table of
+# fetched with `apt-get download` (root only for `apt-get update` on a machine with no package lists). NLTK also wants `lexnames`, the table of
 # WordNet's 45 lexicographer files, which the Debian packages leave out: it is written here.
 set -euo pipefail
 dest=${1:?usage: install-wordnet.sh DEST}
@@ -11,7 +11,9 @@ trap 'rm -rf "$work"' EXIT
 if [ -f /usr/share/wordnet/data.noun ]; then
   src=/usr/share/wordnet
 else
-  (cd "$work" && apt-get download wordnet-base wordnet-sense-index >/dev/null 2>&1)
+  # A fresh machine may have no package lists yet: update them once and retry.
+  (cd "$work" && { apt-get download wordnet-base wordnet-sense-index >/dev/null 2>&1 \
+    || { apt-get update -qq >/dev/null && apt-get download wordnet-base wordnet-sense-index >/dev/null; }; })
   for deb in "$work"/*.deb; do dpkg-deb -x "$deb" "$work/root"; done
   src="$work/root/usr/share/wordnet"
 fi
