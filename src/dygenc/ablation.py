@@ -120,13 +120,14 @@ def results(name: str, base: Params) -> list[dict]:
     """The latest finished train run of each variant of a grid, from MLflow."""
     from mlflow.tracking import MlflowClient
 
+    variants = grid(name)  # an unknown name fails before the store is touched
     client = MlflowClient(tracking_uri(base.mlflow))
     experiment = client.get_experiment_by_name(base.mlflow.experiment)
     if experiment is None:
         return []
     runs = client.search_runs(
         [experiment.experiment_id],
-        filter_string=f"tags.ablation = '{name}' and tags.`dygenc.stage` = 'train'",
+        filter_string=f"tags.ablation = '{name}' and tags.`dygenc.stage` = 'train' and attributes.status = 'FINISHED'",
         order_by=["attributes.start_time DESC"],
     )
     latest: dict[str, dict] = {}
@@ -135,17 +136,20 @@ def results(name: str, base: Params) -> list[dict]:
         if variant in latest or "eval/accuracy" not in run.data.metrics:
             continue
         latest[variant] = {"variant": variant, "run_id": run.info.run_id, **run.data.metrics}
-    order = list(grid(name)) if name in GRIDS else sorted(latest)
-    return [latest[v] for v in order if v in latest]
+    return [latest[v] for v in variants if v in latest]
 
 
 def table(rows: list[dict], title: str) -> str:
-    """Markdown table: per STAR type, Average, shuffled-graph accuracy, compression, training time."""
-    header = ["Setup", *STAR_TYPES, "Avg.", "Shuffled", "Compr.", "Train s"]
+    """Markdown table: per question type (STAR's four, else the AGQA categories the runs logged),
+    Average, shuffled-graph accuracy, compression, training time."""
+    prefix = "eval/accuracy_by_type_"
+    logged = sorted({k[len(prefix):] for r in rows for k in r if k.startswith(prefix)})
+    types = list(STAR_TYPES) if not logged or set(logged) <= set(STAR_TYPES) else logged
+    header = ["Setup", *types, "Avg.", "Shuffled", "Compr.", "Train s"]
     lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
         cells = [r["variant"]]
-        cells += [_fmt(r.get(f"eval/accuracy_by_type_{t}")) for t in STAR_TYPES]
+        cells += [_fmt(r.get(f"{prefix}{t}")) for t in types]
         cells += [_fmt(r.get("eval/accuracy")), _fmt(r.get("eval/accuracy_shuffled_graphs"))]
         compression = r.get("model/compression")
         cells.append(f"{compression:.2f}x" if compression is not None else "-")

@@ -246,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("grid", help="the paper's ablation grids as DVC experiments, and their results table")
     p.add_argument("action", choices=("run", "table"))
     p.add_argument("name", help="temporal | query_tokens | components | learning | profiles")
-    p.add_argument("-S", "--set", action="append", help="extra override for every variant, e.g. -S train.epochs=1")
+    p.add_argument("-S", "--set", action="append", help="extra override for every variant, e.g. -S train.epochs=1 (a variant's own settings win)")
     p.add_argument("--queue", action="store_true", help="queue the experiments (then: dvc exp run --run-all)")
     p.add_argument("--dry-run", action="store_true", help="print the dvc commands only")
     p.add_argument("--only", action="append", help="run only this variant (repeatable)")

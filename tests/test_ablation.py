@@ -1,0 +1,238 @@
+"""Ablation grids: every variant is valid, bad names and impossible combinations are refused with the
+valid choices, and the results table is read back from MLflow in the paper's shape."""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from dygenc.ablation import GRIDS, experiment_commands, grid, results, variant_params
+from dygenc.cli import main
+from dygenc.params import Params, ParamsError, from_dict, load_params
+
+PROJECT_PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
+GRID_CHOICES = "choose one of: temporal, query_tokens, components, learning, profiles"
+TABLE_HEADER = "| Setup | Interaction | Sequence | Prediction | Feasibility | Avg. | Shuffled | Compr. | Train s |"
+
+
+def value_at(params: Params, dotted: str):
+    """The value of a dotted params key, e.g. ``model.qformer.question_aware``."""
+    value = params
+    for name in dotted.split("."):
+        value = getattr(value, name)
+    return value
+
+
+def write_params(folder: Path, tracking_uri: str) -> Path:
+    """A params.yaml holding the defaults and an MLflow store in ``folder``."""
+    path = folder / "params.yaml"
+    path.write_text(f"mlflow:\n  tracking_uri: {tracking_uri}\n", encoding="utf-8")
+    return path
+
+
+def log_run(client, experiment_id: str, start_time: int, tags: dict[str, str], metrics: dict[str, float]) -> str:
+    """A finished MLflow run with these tags and metrics, started at ``start_time`` (ms)."""
+    run_id = client.create_run(experiment_id, start_time=start_time, tags=tags).info.run_id
+    for name, value in metrics.items():
+        client.log_metric(run_id, name, value)
+    client.set_terminated(run_id)
+    return run_id
+
+
+def train_tags(ablation: str, variant: str, stage: str = "train") -> dict[str, str]:
+    return {"dygenc.stage": stage, "ablation": ablation, "variant": variant}
+
+
+ROPE_METRICS = {
+    "eval/accuracy_by_type_Interaction": 0.612, "eval/accuracy_by_type_Sequence": 0.5,
+    "eval/accuracy_by_type_Prediction": 0.444, "eval/accuracy_by_type_Feasibility": 0.4,
+    "eval/accuracy": 0.523, "eval/accuracy_shuffled_graphs": 0.261,
+    "model/compression": 0.0712, "train/seconds": 123.4,
+}  # fmt: skip
+# te was evaluated on Interaction and Sequence questions only, and logged no training time
+TE_METRICS = {
+    "eval/accuracy_by_type_Interaction": 0.7, "eval/accuracy_by_type_Sequence": 0.333,
+    "eval/accuracy": 0.5166, "eval/accuracy_shuffled_graphs": 0.25, "model/compression": 0.125,
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """An MLflow store with the temporal grid's rope and te train runs, beside runs the table must skip."""
+    from mlflow.tracking import MlflowClient
+
+    tmp_path = tmp_path_factory.mktemp("mlflow")
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(uri)
+    experiment = client.create_experiment("dygenc", artifact_location=(tmp_path / "mlartifacts").as_uri())
+    stale = dict(ROPE_METRICS, **{"eval/accuracy": 0.1})
+    log_run(client, experiment, 1_000, train_tags("temporal", "rope"), stale)  # superseded by the later rope run
+    rope = log_run(client, experiment, 2_000, train_tags("temporal", "rope"), ROPE_METRICS)
+    te = log_run(client, experiment, 3_000, train_tags("temporal", "te"), TE_METRICS)
+    log_run(client, experiment, 4_000, train_tags("temporal", "ape"), {"model/compression": 0.1})  # never evaluated
+    log_run(client, experiment, 5_000, train_tags("temporal", "rope", stage="align"), {"eval/accuracy": 0.9})
+    log_run(client, experiment, 6_000, train_tags("query_tokens", "k1"), {"eval/accuracy": 0.8})
+    return {"uri": uri, "params": write_params(tmp_path, uri), "rope": rope, "te": te}
+
+
+def test_results_keep_the_latest_evaluated_train_run_of_each_variant_in_grid_order(store):
+    rows = results("temporal", from_dict({"mlflow": {"tracking_uri": store["uri"]}}))
+    assert [(r["variant"], r["run_id"]) for r in rows] == [("te", store["te"]), ("rope", store["rope"])]
+    assert rows[1] == {"variant": "rope", "run_id": store["rope"], **ROPE_METRICS}
+    assert rows[0] == {"variant": "te", "run_id": store["te"], **TE_METRICS}
+
+
+def test_grid_table_prints_and_writes_the_paper_shaped_markdown(store, tmp_path, capsys):
+    out = tmp_path / "tables" / "temporal.md"
+    assert main(["--params", str(store["params"]), "grid", "table", "temporal", "--out", str(out)]) == 0
+    expected = "\n".join([
+        "**Grid temporal (3 variants)**",
+        "",
+        TABLE_HEADER,
+        "|---|---|---|---|---|---|---|---|---|",
+        "| te | 0.70 | 0.33 | - | - | 0.52 | 0.25 | 0.12x | - |",
+        "| rope | 0.61 | 0.50 | 0.44 | 0.40 | 0.52 | 0.26 | 0.07x | 123 |",
+    ]) + "\n"  # fmt: skip
+    assert capsys.readouterr().out == expected
+    assert out.read_text(encoding="utf-8") == expected
+
+
+def test_grid_table_of_a_grid_without_runs_has_the_header_only(store, capsys):
+    assert main(["--params", str(store["params"]), "grid", "table", "learning"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == ["**Grid learning (6 variants)**", "", TABLE_HEADER, "|---|---|---|---|---|---|---|---|---|"]
+
+
+@pytest.mark.parametrize("base_name", ["defaults", "project"])
+@pytest.mark.parametrize(
+    ("grid_name", "variant"), [(g, v) for g, variants in GRIDS.items() for v in variants]
+)  # fmt: skip
+def test_every_variant_of_every_grid_is_valid_and_applies_its_overrides(base_name, grid_name, variant):
+    base = Params().validate() if base_name == "defaults" else load_params(PROJECT_PARAMS)
+    overrides = GRIDS[grid_name][variant]
+    params = variant_params(base, overrides)
+    for dotted, value in overrides.items():
+        assert value_at(params, dotted) == value, dotted
+    untouched = "model.graph_dim"
+    assert untouched not in overrides and value_at(params, untouched) == value_at(base, untouched)
+
+
+def test_grids_hold_the_papers_variants():
+    assert {name: list(variants) for name, variants in GRIDS.items()} == {
+        "temporal": ["te", "ape", "rope"],
+        "query_tokens": ["k1", "k2", "k4", "k16"],
+        "components": ["zero_shot", "full_text", "GE", "GE+TE", "GE+SE", "GE+TE+SE", "question_only"],
+        "learning": ["default", "no stage 1", "mlp projector", "question-agnostic queries", "mean pooling", "paper"],
+        "profiles": ["paper"],
+    }
+    paper = variant_params(load_params(PROJECT_PARAMS), GRIDS["profiles"]["paper"])
+    assert (paper.align.enabled, paper.model.qformer.question_aware, paper.model.gnn.pooling) == (False, False, "mean")
+    assert (paper.model.projector, paper.train.lr, paper.train.graph_lr, paper.train.projector_lr) == ("mlp", 2e-5, 2e-5, None)
+
+
+def test_variant_params_leave_the_base_untouched():
+    base = load_params(PROJECT_PARAMS)
+    params = variant_params(base, GRIDS["components"]["question_only"])
+    assert (params.model.variant, params.model.temporal_encoding, params.align.enabled) == ("question_only", "none", False)
+    assert (base.model.variant, base.model.temporal_encoding, base.align.enabled) == ("dygenc", "rope", True)
+
+
+def test_experiment_commands_are_one_validated_dvc_run_per_variant():
+    base = from_dict({"mlflow": {"tracking_uri": "sqlite:////runs/mlflow.db"}})
+    assert experiment_commands("temporal", base, {"train.epochs": 1}, queue=True, only=["rope"]) == [[
+        "dvc", "exp", "run", "--queue", "-n", "temporal-rope",
+        "-S", "train.epochs=1", "-S", "model.temporal_encoding=rope", "-S", "model.num_query_tokens=1",
+        "-S", "mlflow.tags.ablation=temporal", "-S", "mlflow.tags.variant=rope",
+        "-S", "mlflow.run_name=temporal/rope", "-S", "mlflow.tracking_uri=sqlite:////runs/mlflow.db",
+    ]]  # fmt: skip
+    for name, variants in GRIDS.items():
+        commands = experiment_commands(name, base, {}, queue=False)
+        experiments = [command[command.index("-n") + 1] for command in commands]
+        assert len(set(experiments)) == len(variants), f"grid {name}: experiment names collide: {experiments}"
+        assert len(commands) == len(variants)
+        assert all(f"mlflow.tags.variant={v}" in c for c, v in zip(commands, variants))
+
+
+def test_grid_run_dry_run_prints_one_command_per_variant(tmp_path, capsys):
+    params = write_params(tmp_path, f"sqlite:///{tmp_path}/mlflow.db")
+    argv = ["--params", str(params), "grid", "run", "query_tokens", "--dry-run", "-S", "train.epochs=1"]
+    assert main(argv) == 0
+    commands = [shlex.split(line) for line in capsys.readouterr().out.splitlines()]
+    assert [c[:5] for c in commands] == [["dvc", "exp", "run", "-n", f"query_tokens-k{k}"] for k in (1, 2, 4, 16)]
+    assert [c[5:9] for c in commands] == [["-S", "train.epochs=1", "-S", f"model.num_query_tokens={k}"] for k in (1, 2, 4, 16)]
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_unknown_grid_is_refused_with_the_grids_listed(store, capsys):
+    with pytest.raises(ParamsError, match=f"unknown grid 'tempral'; {GRID_CHOICES}$"):
+        grid("tempral")
+    params = str(store["params"])
+    assert main(["--params", params, "grid", "run", "tempral", "--dry-run"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err == f"dygenc grid: error: unknown grid 'tempral'; {GRID_CHOICES}\n"
+    assert main(["--params", params, "grid", "table", "tempral"]) == 2
+    assert f"unknown grid 'tempral'; {GRID_CHOICES}" in capsys.readouterr().err
+
+
+def test_unknown_variant_is_refused_with_the_grids_variants_listed(tmp_path, capsys):
+    with pytest.raises(ParamsError, match="grid query_tokens has no variant 'k3'; choose from: k1, k2, k4, k16$"):
+        experiment_commands("query_tokens", Params().validate(), {}, queue=False, only=["k1", "k3"])
+    params = write_params(tmp_path, f"sqlite:///{tmp_path}/mlflow.db")
+    assert main(["--params", str(params), "grid", "run", "query_tokens", "--only", "k3", "--dry-run"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert "grid query_tokens has no variant 'k3'; choose from: k1, k2, k4, k16" in captured.err
+
+
+def test_unknown_grid_action_exits_non_zero_with_the_actions_listed(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["grid", "walk", "temporal"])
+    assert exit_info.value.code == 2
+    assert re.search(r"invalid choice: 'walk' \(choose from '?run'?, '?table'?\)", capsys.readouterr().err)
+
+
+def test_temporal_encoding_without_a_graph_encoder_is_refused_naming_the_valid_settings():
+    base = load_params(PROJECT_PARAMS)
+    with pytest.raises(ParamsError) as refused:
+        variant_params(base, {"model.variant": "question_only", "model.temporal_encoding": "rope",
+                              "model.sequence_encoder": False, "align.enabled": False})  # fmt: skip
+    assert str(refused.value) == (
+        "model.temporal_encoding='rope' needs the graph encoder, but model.variant='question_only' has none: "
+        "set model.temporal_encoding to 'none' or model.variant to 'dygenc'"
+    )
+    with pytest.raises(ParamsError, match="model.temporal_encoding='sinusoid' is not valid; choose one of: none, rope, ape, te"):
+        variant_params(base, {"model.temporal_encoding": "sinusoid"})
+    with pytest.raises(ParamsError, match=r"unknown parameter model\.temporal; valid keys here: .*, temporal_encoding, "):
+        variant_params(base, {"model.temporal": "rope"})
+
+
+@pytest.fixture
+def dvc_calls(monkeypatch: pytest.MonkeyPatch) -> list[list[str]]:
+    """Records the commands the grid would hand to DVC, running none of them."""
+    calls: list[list[str]] = []
+    monkeypatch.setattr("dygenc.ablation.subprocess.run", lambda command, **kwargs: calls.append(command))
+    return calls
+
+
+def test_grid_run_refuses_an_impossible_combination_before_any_training(tmp_path, capsys, dvc_calls):
+    params = write_params(tmp_path, f"sqlite:///{tmp_path}/mlflow.db")
+    assert main(["--params", str(params), "grid", "run", "temporal", "-S", "model.variant=full_text"]) == 2
+    assert capsys.readouterr().err == (
+        "dygenc grid: error: grid temporal variant te: model.temporal_encoding='te' needs the graph encoder, but "
+        "model.variant='full_text' has none: set model.temporal_encoding to 'none' or model.variant to 'dygenc'\n"
+    )
+    # the first two variants of components are valid, the third is not: nothing may start
+    assert main(["--params", str(params), "grid", "run", "components", "-S", "model.projector=aligned"]) == 2
+    assert "grid components variant GE: model.projector=aligned starts from the stage-1 head: set align.enabled=true" in (
+        capsys.readouterr().err
+    )
+    assert dvc_calls == []
+    assert main(["--params", str(params), "grid", "run", "profiles", "--queue"]) == 0
+    assert [c[:6] for c in dvc_calls] == [["dvc", "exp", "run", "--queue", "-n", "profiles-paper"]]
+    assert capsys.readouterr().out.splitlines()[-1] == (
+        "queued 1 experiments: run them with `dvc exp run --run-all` (add -j N for N at once)"
+    )
