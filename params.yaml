@@ -27,18 +27,18 @@ model:
   temporal_encoding: rope       # none | rope | ape | te
   sequence_encoder: true        # Q-Former on; off: all m graph tokens go to the LLM
   num_query_tokens: 1
-  graph_dim: 384
+  graph_dim: 192
   max_graphs: 256               # longest graph sequence accepted at load time
   system_prompt: Answer briefly.   # short: every prompt token costs training time
   attn_implementation: auto     # auto: eager on CPU, sdpa on GPU
-  projector: mlp                # mlp (paper) | aligned (starts in the LLM's embedding space; needs align)
+  projector: aligned            # mlp (paper) | aligned (starts in the LLM's embedding space; needs align)
   prompt_choices: false         # list the answer choices in the prompt (paper: no)
   gnn:
-    layers: 3
+    layers: 2                   # paper: 3 layers of 384 (half the speed, no better here)
     heads: 4
-    hidden_dim: 384
+    hidden_dim: 192
     dropout: 0.1
-    pooling: mean               # mean (paper) | attention
+    pooling: attention          # mean (paper) | attention
   qformer:
     layers: 2
     heads: 4
@@ -53,7 +53,7 @@ model:
 
 align:                          # stage 1: graph path alone against answer embeddings (false: the paper)
   enabled: true
-  epochs: 8
+  epochs: 30                    # ~8 s each on 2 cores
   batch_size: 32
   lr: 0.0005
   weight_decay: 0.05
@@ -63,12 +63,12 @@ train:
   epochs: 2
   batch_size: 32
   micro_batch_size: 32
-  lr: 0.0002                    # LoRA and the graph special tokens (paper: 2e-5 on 60k questions)
+  lr: 0.001                     # LoRA and the graph special tokens (paper: 2e-5 on 60k questions)
   graph_lr: 0.0001              # graph path (GNN, temporal encoding, Q-Former)
   projector_lr: null            # projector (null: graph_lr)
   weight_decay: 0.05
   betas: [0.9, 0.95]
-  warmup_epochs: 1.0
+  warmup_epochs: 0.1            # paper: 1.0 (stage 1 already did the warming up)
   grad_clip: 0.1
   patience: 2
   precision: auto               # bf16-mixed where the CPU/GPU supports it

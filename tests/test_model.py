@@ -183,23 +183,19 @@ def test_learning_switches_build_their_modules_and_off_is_the_paper(tiny_params,
 
     qformer = tiny_params.model.qformer
     gnn = tiny_params.model.gnn
-    paper = model_for(tiny_params, data, projector="mlp", frame_context_layers=0,
+    paper = model_for(tiny_params, data, projector="mlp",
                       gnn=dataclasses.replace(gnn, pooling="mean"),
                       qformer=dataclasses.replace(qformer, question_aware=False))  # fmt: skip
     path = paper.graph_path
-    assert path.encoder.pool is None and path.frame_context is None
+    assert path.encoder.pool is None
     assert path.sequence_encoder.question_proj is None and paper.projector.kind == "mlp"
-    switched = model_for(tiny_params, data, projector="aligned", frame_context_layers=2,
+    switched = model_for(tiny_params, data, projector="aligned",
                          gnn=dataclasses.replace(gnn, pooling="attention"),
                          qformer=dataclasses.replace(qformer, question_aware=True))  # fmt: skip
     path = switched.graph_path
     assert isinstance(path.encoder.pool, AttentionalAggregation)
-    assert len(path.frame_context.layers) == 2
     assert path.sequence_encoder.question_proj.in_features == data.table.dim
     assert switched.projector.kind == "aligned" and switched.projector.inner.out_features == data.table.dim
-    batch = small_batch(data, 3)
-    tokens, padding = path.graph_tokens(batch)
-    assert torch.all(tokens[padding] == 0)  # frame context keeps padding at zero
 
 
 @pytest.mark.slow

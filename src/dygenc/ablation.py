@@ -24,6 +24,7 @@ _NO_GRAPH = {"model.temporal_encoding": "none", "model.sequence_encoder": False,
 # The paper's architecture and recipe: no stage 1, question-agnostic queries, mean pooling, an MLP
 # projector, one learning rate of 2e-5 and a warm-up epoch.
 _PAPER = {"align.enabled": False, "model.qformer.question_aware": False, "model.gnn.pooling": "mean",
+          "model.graph_dim": 384, "model.gnn.hidden_dim": 384, "model.gnn.layers": 3,
           "model.projector": "mlp", "train.lr": 2e-5, "train.graph_lr": 2e-5, "train.projector_lr": None,
           "train.warmup_epochs": 1.0}  # fmt: skip
 

@@ -93,7 +93,6 @@ class ModelParams:
     attn_implementation: str = "auto"  # auto: eager on CPU (faster for short prompts), sdpa on GPU
     projector: str = "mlp"  # mlp (the paper) | aligned (starts in the LLM's embedding space; needs align)
     prompt_choices: bool = False  # list the question's answer choices in the prompt (the paper: no)
-    frame_context_layers: int = 0  # self-attention over the time-encoded graph tokens (the paper: 0)
     gnn: GNNParams = field(default_factory=GNNParams)
     qformer: QFormerParams = field(default_factory=QFormerParams)
     lora: LoRAParams = field(default_factory=LoRAParams)
@@ -209,13 +208,6 @@ class Params:
                 )
         if m.num_query_tokens < 1:
             raise ParamsError(f"model.num_query_tokens must be at least 1, got {m.num_query_tokens}")
-        if m.frame_context_layers < 0:
-            raise ParamsError(f"model.frame_context_layers must be 0 or more, got {m.frame_context_layers}")
-        if m.frame_context_layers and not m.uses_graph_encoder:
-            raise ParamsError(
-                f"model.frame_context_layers={m.frame_context_layers} needs the graph encoder, but "
-                f"model.variant={m.variant!r} has none: set it to 0 or model.variant to 'dygenc'"
-            )
         if m.qformer.question_aware and not m.sequence_encoder:
             raise ParamsError("model.qformer.question_aware=true needs model.sequence_encoder=true")
         if m.graph_dim % m.qformer.heads or m.graph_dim % 2:

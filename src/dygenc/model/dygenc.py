@@ -35,18 +35,6 @@ class GraphPath(nn.Module):
         )
         self.temporal = build_temporal_encoding(cfg.temporal_encoding, cfg.graph_dim)
         q = cfg.qformer
-        # Lets each frame's token see its neighbours in time, so "the action before X" is one lookup
-        # for the Q-Former instead of two.
-        self.frame_context = (
-            nn.TransformerEncoder(
-                nn.TransformerEncoderLayer(cfg.graph_dim, q.heads, q.ffn_mult * cfg.graph_dim, q.dropout,
-                                           activation="gelu", batch_first=True, norm_first=True),  # fmt: skip
-                cfg.frame_context_layers,
-                enable_nested_tensor=False,
-            )
-            if cfg.frame_context_layers
-            else None
-        )
         self.sequence_encoder = (
             QFormer(cfg.graph_dim, cfg.num_query_tokens, q.layers, q.heads, q.ffn_mult, q.dropout,
                     question_dim if q.question_aware else None)  # fmt: skip
@@ -63,10 +51,8 @@ class GraphPath(nn.Module):
         t = batch.t_norm.new_zeros(batch.size, m)
         t[batch.graph_question, batch.graph_slot] = batch.t_norm
         padding = torch.arange(m, device=h.device)[None, :] >= batch.seq_lens[:, None]
-        tokens = self.temporal(tokens, t)
-        if self.frame_context is not None:
-            tokens = self.frame_context(tokens, src_key_padding_mask=padding)
-        return tokens.masked_fill(padding.unsqueeze(-1), 0.0), padding
+        tokens = self.temporal(tokens, t).masked_fill(padding.unsqueeze(-1), 0.0)
+        return tokens, padding
 
     def forward(self, batch: GraphBatch, return_attention: bool = False):
         """-> (tokens [B, n, d], padding [B, n]) with n = k (sequence encoder) or m, plus the Q-Former's
