@@ -29,8 +29,10 @@ install: $(VENV)/.installed wordnet
 
 install-dev: $(VENV)/.installed-dev wordnet
 
+# `dvc add` also puts the sample into the DVC cache, which queued and --temp experiments read from.
 sample: install
 	$(BIN)/dygenc sample data
+	$(BIN)/dvc add -q data
 
 repro: install
 	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/dvc repro

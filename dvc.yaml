@@ -56,6 +56,8 @@ stages:
     params:
       - model
       - train
+      - mlflow.run_name   # a tagged run (an ablation variant) is a new run, even with unchanged params
+      - mlflow.tags
     outs:
       - artifacts/model
     metrics:

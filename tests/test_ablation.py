@@ -116,7 +116,7 @@ def test_every_variant_of_every_grid_is_valid_and_applies_its_overrides(base_nam
     params = variant_params(base, overrides)
     for dotted, value in overrides.items():
         assert value_at(params, dotted) == value, dotted
-    untouched = "model.graph_dim"
+    untouched = "model.llm"
     assert untouched not in overrides and value_at(params, untouched) == value_at(base, untouched)
 
 
@@ -161,8 +161,8 @@ def test_grid_run_dry_run_prints_one_command_per_variant(tmp_path, capsys):
     argv = ["--params", str(params), "grid", "run", "query_tokens", "--dry-run", "-S", "train.epochs=1"]
     assert main(argv) == 0
     commands = [shlex.split(line) for line in capsys.readouterr().out.splitlines()]
-    assert [c[:5] for c in commands] == [["dvc", "exp", "run", "-n", f"query_tokens-k{k}"] for k in (1, 2, 4, 16)]
-    assert [c[5:9] for c in commands] == [["-S", "train.epochs=1", "-S", f"model.num_query_tokens={k}"] for k in (1, 2, 4, 16)]
+    assert [c[:6] for c in commands] == [["dvc", "exp", "run", "--temp", "-n", f"query_tokens-k{k}"] for k in (1, 2, 4, 16)]
+    assert [c[6:10] for c in commands] == [["-S", "train.epochs=1", "-S", f"model.num_query_tokens={k}"] for k in (1, 2, 4, 16)]
     assert not (tmp_path / "mlflow.db").exists()
 
 

@@ -1,9 +1,9 @@
 """The paper's ablation grids as DVC experiments, and their results table from MLflow.
 
 Each grid is a list of named variants, each a set of params overrides. ``dygenc grid run NAME``
-hands every variant to DVC (``dvc exp run -S ...``, queued with ``--queue`` for
-``dvc exp run --run-all``), tagged in MLflow with the grid and variant names; ``dygenc grid table
-NAME`` reads those runs back and prints a table shaped like the paper's.
+hands every variant to DVC (``dvc exp run --temp -S ...``, one after the other, or queued with
+``--queue`` for ``dvc exp run --run-all``), tagged in MLflow with the grid and variant names;
+``dygenc grid table NAME`` reads those runs back and prints a table shaped like the paper's.
 """
 
 from __future__ import annotations
@@ -96,7 +96,8 @@ def experiment_commands(
             variant_params(base, settings)
         except ParamsError as err:
             raise ParamsError(f"grid {name} variant {variant}: {err}") from None
-        command = ["dvc", "exp", "run", *(["--queue"] if queue else []), "-n", _exp_name(name, variant)]
+        # --temp: each variant runs from the committed baseline, so one's settings never leak into the next
+        command = ["dvc", "exp", "run", "--queue" if queue else "--temp", "-n", _exp_name(name, variant)]
         for key, value in settings.items():
             command += ["-S", f"{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}"]
         commands.append(command)
