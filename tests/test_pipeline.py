@@ -49,6 +49,7 @@ def test_dvc_repro_runs_every_stage_and_registers_a_champion(project):
     assert {"accuracy", "accuracy_by_type", "accuracy_shuffled_graphs", "n_questions"} <= set(metrics)
     decision = json.loads((project / "metrics" / "register.json").read_text())
     assert decision["promoted"] and decision["version"] == 1
+    assert not [p.name for p in project.iterdir() if p.name.isdigit()]  # no stray Lightning checkpoint folders
     lock = yaml.safe_load((project / "dvc.lock").read_text())
     assert set(lock["stages"]) == {"prepare", "embed", "align", "train", "evaluate", "register"}
     again = dvc("repro", cwd=project)

@@ -77,6 +77,8 @@ def _trainer(params: Params, epochs: int, logger, callbacks, accumulate: int = 1
         log_every_n_steps=1,
         num_sanity_val_steps=0,
         enable_model_summary=False,
+        # only where a ModelCheckpoint says where (else Lightning writes into ./<experiment id>/)
+        enable_checkpointing=any(isinstance(c, ModelCheckpoint) for c in callbacks),
     )
 
 
