@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 import shlex
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -144,16 +145,16 @@ def test_experiment_commands_are_one_validated_dvc_run_per_variant():
     base = from_dict({"mlflow": {"tracking_uri": "sqlite:////runs/mlflow.db"}})
     assert experiment_commands("temporal", base, {"train.epochs": 1}, queue=True, only=["rope"]) == [[
         "dvc", "exp", "run", "--queue", "-n", "temporal-rope",
-        "-S", "train.epochs=1", "-S", "model.temporal_encoding=rope", "-S", "model.num_query_tokens=1",
-        "-S", "mlflow.tags.ablation=temporal", "-S", "mlflow.tags.variant=rope",
-        "-S", "mlflow.run_name=temporal/rope", "-S", "mlflow.tracking_uri=sqlite:////runs/mlflow.db",
+        "-S", "++train.epochs=1", "-S", "++model.temporal_encoding=rope", "-S", "++model.num_query_tokens=1",
+        "-S", "++mlflow.tags.ablation=temporal", "-S", "++mlflow.tags.variant=rope",
+        "-S", "++mlflow.run_name=temporal/rope", "-S", "++mlflow.tracking_uri=sqlite:////runs/mlflow.db",
     ]]  # fmt: skip
     for name, variants in GRIDS.items():
         commands = experiment_commands(name, base, {}, queue=False)
         experiments = [command[command.index("-n") + 1] for command in commands]
         assert len(set(experiments)) == len(variants), f"grid {name}: experiment names collide: {experiments}"
         assert len(commands) == len(variants)
-        assert all(f"mlflow.tags.variant={v}" in c for c, v in zip(commands, variants))
+        assert all(f"++mlflow.tags.variant={v}" in c for c, v in zip(commands, variants))
 
 
 def test_grid_run_dry_run_prints_one_command_per_variant(tmp_path, capsys):
@@ -162,7 +163,7 @@ def test_grid_run_dry_run_prints_one_command_per_variant(tmp_path, capsys):
     assert main(argv) == 0
     commands = [shlex.split(line) for line in capsys.readouterr().out.splitlines()]
     assert [c[:6] for c in commands] == [["dvc", "exp", "run", "--temp", "-n", f"query_tokens-k{k}"] for k in (1, 2, 4, 16)]
-    assert [c[6:10] for c in commands] == [["-S", "train.epochs=1", "-S", f"model.num_query_tokens={k}"] for k in (1, 2, 4, 16)]
+    assert [c[6:10] for c in commands] == [["-S", "++train.epochs=1", "-S", f"++model.num_query_tokens={k}"] for k in (1, 2, 4, 16)]
     assert not (tmp_path / "mlflow.db").exists()
 
 
@@ -214,7 +215,11 @@ def test_temporal_encoding_without_a_graph_encoder_is_refused_naming_the_valid_s
 def dvc_calls(monkeypatch: pytest.MonkeyPatch) -> list[list[str]]:
     """Records the commands the grid would hand to DVC, running none of them."""
     calls: list[list[str]] = []
-    monkeypatch.setattr("dygenc.ablation.subprocess.run", lambda command, **kwargs: calls.append(command))
+    def record(command, **kwargs):
+        calls.append(command)
+        return subprocess.CompletedProcess(command, 0)
+
+    monkeypatch.setattr("dygenc.ablation.subprocess.run", record)
     return calls
 
 
@@ -236,3 +241,17 @@ def test_grid_run_refuses_an_impossible_combination_before_any_training(tmp_path
     assert capsys.readouterr().out.splitlines()[-1] == (
         "queued 1 experiments: run them with `dvc exp run --run-all` (add -j N for N at once)"
     )
+
+
+def test_a_failing_experiment_stops_the_grid_naming_it(tmp_path, monkeypatch):
+    calls: list[list[str]] = []
+
+    def fail(command, **kwargs):
+        calls.append(command)
+        return subprocess.CompletedProcess(command, 255)
+
+    monkeypatch.setattr("dygenc.ablation.subprocess.run", fail)
+    params = write_params(tmp_path, f"sqlite:///{tmp_path}/mlflow.db")
+    with pytest.raises(SystemExit, match=r"grid temporal: `dvc exp run` of temporal-te exited with 255"):
+        main(["--params", str(params), "grid", "run", "temporal"])
+    assert len(calls) == 1  # the grid stops at the first failure

@@ -99,7 +99,8 @@ def experiment_commands(
         # --temp: each variant runs from the committed baseline, so one's settings never leak into the next
         command = ["dvc", "exp", "run", "--queue" if queue else "--temp", "-n", _exp_name(name, variant)]
         for key, value in settings.items():
-            command += ["-S", f"{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}"]
+            # ++: Hydra's add-or-override, as tags and run names are not in params.yaml yet
+            command += ["-S", f"++{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}"]
         commands.append(command)
     return commands
 
@@ -113,7 +114,9 @@ def run_grid(name: str, base: Params, extra: dict, queue: bool, dry_run: bool, o
     for command in commands:
         log(shlex.join(command))
         if not dry_run:
-            subprocess.run(command, check=True)
+            code = subprocess.run(command).returncode
+            if code:
+                raise SystemExit(f"grid {name}: `dvc exp run` of {command[command.index('-n') + 1]} exited with {code}")
     if queue and not dry_run:
         log(f"queued {len(commands)} experiments: run them with `dvc exp run --run-all` (add -j N for N at once)")
 
