@@ -53,7 +53,7 @@ model:
 
 align:                          # stage 1: graph path alone against answer embeddings (false: the paper)
   enabled: true
-  epochs: 30                    # ~8 s each on 2 cores
+  epochs: 40                    # ~8 s each on 2 cores (30: val 0.72-0.74, 45: 0.755)
   batch_size: 32
   lr: 0.0005
   weight_decay: 0.05
