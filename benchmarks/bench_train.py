@@ -6,7 +6,7 @@ Three settings run on the same batches of the embedded sample (batch 32, SmolLM2
 - ``dygenc``: the project's step: k soft tokens, bf16 autocast with the frozen LLM stored in bf16,
   eager attention on the CPU, logits only at answer positions;
 - ``full_text``: the same step for the full-text fine-tuning baseline (graphs textualized in the
-  prompt), to show what the soft tokens save;
+  prompt), to show what the soft tokens save; micro-batches of 4 accumulated into the batch of 32;
 - ``naive``: DyGEnc's inputs through the textbook step: float32, SDPA attention, and the LLM's own
   loss over full-vocabulary logits at every position.
 
@@ -35,6 +35,9 @@ from pathlib import Path
 
 SETTINGS = ("dygenc", "full_text", "naive")
 BATCH = 32
+# ~1,040 prompt tokens a question: 32 at once need ~40 GB of attention activations, so the full-text
+# step accumulates micro-batches of 4 into the same batch of 32 (as train.micro_batch_size would)
+FULL_TEXT_MICRO_BATCH = 4
 
 
 def prepare_sample(root: Path) -> tuple[Path, Path]:
@@ -70,7 +73,10 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
     dm.setup()
     torch.manual_seed(0)
     model = build_model(cfg, dm.feature_dim, dm.table.dim).train()
-    batches = dm.batches(dm.questions("train", BATCH * (steps + 1)), BATCH)
+    micro = FULL_TEXT_MICRO_BATCH if setting == "full_text" else BATCH
+    micro_batches = dm.batches(dm.questions("train", BATCH * (steps + 1)), micro)
+    per_step = BATCH // micro
+    groups = [micro_batches[i:i + per_step] for i in range(0, len(micro_batches), per_step)]
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     if setting == "naive":
         autocast, loss_fn = torch.autocast("cpu", enabled=False), naive_loss
@@ -78,23 +84,25 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
         model.cast_frozen(torch.bfloat16)
         autocast, loss_fn = torch.autocast("cpu", dtype=torch.bfloat16), type(model).loss
 
-    def step(batch) -> float:
-        with autocast:
-            loss = loss_fn(model, batch)
-        loss.backward()
+    def step(group) -> None:
+        for batch in group:
+            with autocast:
+                loss = loss_fn(model, batch) / len(group)
+            loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
-        return float(loss)
 
-    step(batches[0])  # warm-up: allocations, kernels
+    step(groups[0])  # warm-up: allocations, kernels
+    timed = [b for group in groups[1:] for b in group]
     tokens = [sum(len(p.input_ids) + len(p.answer_ids) for p in model.encode_prompts(
-        b, [cfg.num_query_tokens] * b.size if cfg.variant == "dygenc" else None, True)) / b.size for b in batches[1:]]  # fmt: skip
+        b, [cfg.num_query_tokens] * b.size if cfg.variant == "dygenc" else None, True)) / b.size for b in timed]  # fmt: skip
     start = time.perf_counter()
-    for batch in batches[1:]:
-        step(batch)
+    for group in groups[1:]:
+        step(group)
     seconds = time.perf_counter() - start
     return {
         "setting": setting,
+        "micro_batch": micro,
         "samples_per_s": BATCH * steps / seconds,
         "seconds_per_step": seconds / steps,
         "tokens_per_sample": sum(tokens) / len(tokens),

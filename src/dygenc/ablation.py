@@ -36,7 +36,8 @@ GRIDS: dict[str, dict[str, dict]] = {
     # paper Table III: components, with the text baselines and the question-only floor
     "components": {
         "zero_shot": {"model.variant": "zero_shot", "train.epochs": 0, **_NO_GRAPH},
-        "full_text": {"model.variant": "full_text", **_NO_GRAPH},
+        # ~1,040 prompt tokens a question: batches of 32 run out of memory on a 24 GB machine
+        "full_text": {"model.variant": "full_text", "train.micro_batch_size": 4, **_NO_GRAPH},
         "GE": {"model.temporal_encoding": "none", "model.sequence_encoder": False, "model.qformer.question_aware": False},
         "GE+TE": {"model.temporal_encoding": "rope", "model.sequence_encoder": False, "model.qformer.question_aware": False},
         "GE+SE": {"model.temporal_encoding": "none", "model.sequence_encoder": True},
