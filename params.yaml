@@ -30,7 +30,7 @@ model:
   graph_dim: 192
   max_graphs: 256               # longest graph sequence accepted at load time
   system_prompt: Answer briefly.   # short: every prompt token costs training time
-  attn_implementation: auto     # auto: eager on CPU, sdpa on GPU
+  attn_implementation: auto     # auto: eager on CPU, sdpa on GPU and for full-text prompts
   projector: aligned            # mlp (paper) | aligned (starts in the LLM's embedding space; needs align)
   prompt_choices: false         # list the answer choices in the prompt (paper: no)
   gnn:

@@ -65,7 +65,8 @@ def load_llm(name: str, cache_dir: str | os.PathLike | None = None, attn_impleme
 
     The new token rows start at the mean input embedding (deterministic, so a saved adapter
     reproduces them exactly). ``attn_implementation="auto"`` picks eager attention on the CPU, where
-    it trains prompts of ~50 tokens faster than SDPA, and SDPA on a GPU.
+    it trains prompts of ~50 tokens faster than SDPA, and SDPA on a GPU (``build_model`` asks for
+    SDPA for the variants with the graphs as text).
     """
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
