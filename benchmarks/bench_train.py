@@ -15,7 +15,7 @@ The figures are printed and written as JSON to ``--out``.
 
 Run from the repository root (it prepares a small sample in a temporary folder unless given one):
 
-    python benchmarks/bench_train.py [--steps 5] [--out benchmarks/results/train.json]
+    python benchmarks/bench_train.py [--steps 5] [--full-text-steps 1] [--out benchmarks/results/train.json]
 """
 
 from __future__ import annotations
@@ -114,6 +114,7 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=5, help="timed steps per setting (after one warm-up)")
+    parser.add_argument("--full-text-steps", type=int, default=1, help="timed steps of the full-text setting")
     parser.add_argument("--shards")
     parser.add_argument("--embeddings")
     parser.add_argument("--out", default="benchmarks/results/train.json")
@@ -128,7 +129,8 @@ def main() -> None:
         results = {}
         for setting in SETTINGS:
             command = [sys.executable, __file__, "--worker", setting, "--shards", str(shards),
-                       "--embeddings", str(embeddings), "--steps", str(args.steps)]  # fmt: skip
+                       "--embeddings", str(embeddings),
+                       "--steps", str(args.full_text_steps if setting == "full_text" else args.steps)]  # fmt: skip
             out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
             results[setting] = json.loads(out.strip().splitlines()[-1])
     report = {
