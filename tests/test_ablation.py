@@ -52,6 +52,9 @@ ROPE_METRICS = {
     "eval/accuracy_by_type_Prediction": 0.444, "eval/accuracy_by_type_Feasibility": 0.4,
     "eval/accuracy": 0.523, "eval/accuracy_shuffled_graphs": 0.261,
     "model/compression": 0.0712, "train/seconds": 123.4,
+    # also logged by the evaluate stage, and not columns of their own
+    "eval/accuracy_by_type_Average": 0.523, "eval/accuracy_by_type_shuffled_graphs_Interaction": 0.25,
+    "eval/accuracy_by_type_shuffled_graphs_Average": 0.261,
 }  # fmt: skip
 # te was evaluated on Interaction and Sequence questions only, and logged no training time
 TE_METRICS = {
@@ -94,8 +97,8 @@ def test_grid_table_prints_and_writes_the_paper_shaped_markdown(store, tmp_path,
         "",
         TABLE_HEADER,
         "|---|---|---|---|---|---|---|---|---|",
-        "| te | 0.70 | 0.33 | - | - | 0.52 | 0.25 | 0.12x | - |",
-        "| rope | 0.61 | 0.50 | 0.44 | 0.40 | 0.52 | 0.26 | 0.07x | 123 |",
+        "| te | 0.70 | 0.33 | - | - | 0.52 | 0.25 | 0.125x | - |",
+        "| rope | 0.61 | 0.50 | 0.44 | 0.40 | 0.52 | 0.26 | 0.071x | 123 |",
     ]) + "\n"  # fmt: skip
     assert capsys.readouterr().out == expected
     assert out.read_text(encoding="utf-8") == expected

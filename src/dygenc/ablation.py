@@ -149,7 +149,9 @@ def table(rows: list[dict], title: str) -> str:
     """Markdown table: per question type (STAR's four, else the AGQA categories the runs logged),
     Average, shuffled-graph accuracy, compression, training time."""
     prefix = "eval/accuracy_by_type_"
-    logged = sorted({k[len(prefix):] for r in rows for k in r if k.startswith(prefix)})
+    # per-type accuracies only: not the Average, nor the shuffled-graph counterfactual's per type
+    logged = sorted({k[len(prefix):] for r in rows for k in r if k.startswith(prefix)
+                     and not k.startswith(f"{prefix}shuffled_graphs") and k != f"{prefix}Average"})  # fmt: skip
     types = list(STAR_TYPES) if not logged or set(logged) <= set(STAR_TYPES) else logged
     header = ["Setup", *types, "Avg.", "Shuffled", "Compr.", "Train s"]
     lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -158,7 +160,7 @@ def table(rows: list[dict], title: str) -> str:
         cells += [_fmt(r.get(f"{prefix}{t}")) for t in types]
         cells += [_fmt(r.get("eval/accuracy")), _fmt(r.get("eval/accuracy_shuffled_graphs"))]
         compression = r.get("model/compression")
-        cells.append(f"{compression:.2f}x" if compression is not None else "-")
+        cells.append(f"{compression:.3f}x" if compression is not None else "-")  # three decimals: k = 1 compresses to ~0.003x
         seconds = r.get("train/seconds")
         cells.append(f"{seconds:.0f}" if seconds is not None else "-")
         lines.append("| " + " | ".join(cells) + " |")
