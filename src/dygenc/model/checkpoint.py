@@ -28,12 +28,7 @@ _RUNTIME_ONLY = {"max_graphs", "attn_implementation"}  # may differ between trai
 
 
 def build_model(cfg: ModelParams, feature_dim: int, question_dim: int, cache_dir: str | None = None) -> DyGEnc:
-    attention = cfg.attn_implementation
-    if attention == "auto" and cfg.graph_text_in_prompt:
-        # textualized graphs make prompts of ~1,000+ tokens: eager attention would keep every
-        # [tokens x tokens] probability matrix for backward (tens of GB at batch 4 on the sample)
-        attention = "sdpa"
-    llm, tokenizer = load_llm(cfg.llm, cache_dir, attention)
+    llm, tokenizer = load_llm(cfg.llm, cache_dir, cfg.attn_implementation, long_prompts=cfg.graph_text_in_prompt)
     if cfg.variant != "zero_shot":
         llm = add_lora(llm, cfg.lora, tokenizer.convert_tokens_to_ids([GRAPH_START, GRAPH_END]))
     return DyGEnc(cfg, llm, tokenizer, feature_dim, question_dim)

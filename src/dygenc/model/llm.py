@@ -60,18 +60,20 @@ def resolve_llm(name: str, cache_dir: str | os.PathLike | None = None) -> str:
     return name
 
 
-def load_llm(name: str, cache_dir: str | os.PathLike | None = None, attn_implementation: str = "auto"):
+def load_llm(name: str, cache_dir: str | os.PathLike | None = None, attn_implementation: str = "auto",
+             long_prompts: bool = False):  # fmt: skip
     """A frozen causal LM and its tokenizer, with ``<graph>`` / ``</graph>`` added as special tokens.
 
     The new token rows start at the mean input embedding (deterministic, so a saved adapter
     reproduces them exactly). ``attn_implementation="auto"`` picks eager attention on the CPU, where
-    it trains prompts of ~50 tokens faster than SDPA, and SDPA on a GPU (``build_model`` asks for
-    SDPA for the variants with the graphs as text).
+    it trains prompts of ~50 tokens faster than SDPA, and SDPA on a GPU or for ``long_prompts``
+    (graphs as text, ~1,000+ tokens: eager attention would keep every [tokens x tokens] matrix for
+    backward, tens of GB at batch 4 on the sample).
     """
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
     if attn_implementation == "auto":
-        attn_implementation = "sdpa" if torch.cuda.is_available() else "eager"
+        attn_implementation = "sdpa" if torch.cuda.is_available() or long_prompts else "eager"
     location = resolve_llm(name, cache_dir)
     tokenizer = AutoTokenizer.from_pretrained(location)
     model = AutoModelForCausalLM.from_pretrained(location, dtype=torch.float32, attn_implementation=attn_implementation)
