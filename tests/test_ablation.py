@@ -168,6 +168,9 @@ def test_grid_run_dry_run_prints_one_command_per_variant(tmp_path, capsys):
     assert [c[:6] for c in commands] == [["dvc", "exp", "run", "--temp", "-n", f"query_tokens-k{k}"] for k in (1, 2, 4, 16)]
     assert [c[6:10] for c in commands] == [["-S", "++train.epochs=1", "-S", f"++model.num_query_tokens={k}"] for k in (1, 2, 4, 16)]
     assert not (tmp_path / "mlflow.db").exists()
+    # --force overwrites experiments of the same name from an earlier run on this commit
+    assert main(argv + ["--force", "--only", "k2"]) == 0
+    assert shlex.split(capsys.readouterr().out)[:7] == ["dvc", "exp", "run", "--temp", "-f", "-n", "query_tokens-k2"]
 
 
 def test_unknown_grid_is_refused_with_the_grids_listed(store, capsys):

@@ -80,9 +80,12 @@ def variant_params(base: Params, overrides: dict) -> Params:
 
 
 def experiment_commands(
-    name: str, base: Params, extra: dict, queue: bool, only: list[str] | None = None
+    name: str, base: Params, extra: dict, queue: bool, only: list[str] | None = None, force: bool = False
 ) -> list[list[str]]:
-    """One ``dvc exp run`` per variant (or the ``only`` ones), every variant validated first."""
+    """One ``dvc exp run`` per variant (or the ``only`` ones), every variant validated first.
+
+    ``force`` reruns variants that already ran on this commit: DVC refuses a second experiment of the
+    same name on one baseline unless ``-f`` overwrites it."""
     variants = grid(name)
     unknown = sorted(set(only or []) - set(variants))
     if unknown:
@@ -98,7 +101,8 @@ def experiment_commands(
         except ParamsError as err:
             raise ParamsError(f"grid {name} variant {variant}: {err}") from None
         # --temp: each variant runs from the committed baseline, so one's settings never leak into the next
-        command = ["dvc", "exp", "run", "--queue" if queue else "--temp", "-n", _exp_name(name, variant)]
+        command = ["dvc", "exp", "run", "--queue" if queue else "--temp", *(["-f"] if force else [])]
+        command += ["-n", _exp_name(name, variant)]
         for key, value in settings.items():
             # ++: Hydra's add-or-override, as tags and run names are not in params.yaml yet
             command += ["-S", f"++{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}"]
@@ -110,8 +114,10 @@ def _exp_name(grid_name: str, variant: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "-" for c in f"{grid_name}-{variant}").strip("-").lower()
 
 
-def run_grid(name: str, base: Params, extra: dict, queue: bool, dry_run: bool, only=None, log=print) -> None:
-    commands = experiment_commands(name, base, extra, queue, only)
+def run_grid(
+    name: str, base: Params, extra: dict, queue: bool, dry_run: bool, only=None, force=False, log=print
+) -> None:
+    commands = experiment_commands(name, base, extra, queue, only, force)
     for command in commands:
         log(shlex.join(command))
         if not dry_run:

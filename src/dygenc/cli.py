@@ -140,7 +140,7 @@ def _grid(args, params) -> None:
         for item in args.set or []:
             key, _, value = item.partition("=")
             extra[key] = yaml.safe_load(value)
-        run_grid(args.name, params, extra, queue=args.queue, dry_run=args.dry_run, only=args.only)
+        run_grid(args.name, params, extra, queue=args.queue, dry_run=args.dry_run, only=args.only, force=args.force)
     else:
         print(write_table(args.name, params, args.out), end="")
 
@@ -250,6 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queue", action="store_true", help="queue the experiments (then: dvc exp run --run-all)")
     p.add_argument("--dry-run", action="store_true", help="print the dvc commands only")
     p.add_argument("--only", action="append", help="run only this variant (repeatable)")
+    p.add_argument("--force", action="store_true", help="rerun variants that already ran on this commit (dvc exp run -f)")
     p.add_argument("--out", type=Path, help="table: also write it to this markdown file")
     p.set_defaults(run=_grid)
 
