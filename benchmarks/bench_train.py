@@ -35,9 +35,6 @@ from pathlib import Path
 
 SETTINGS = ("dygenc", "full_text", "naive")
 BATCH = 32
-# ~1,040 prompt tokens a question: 32 at once need ~40 GB of attention activations, so the full-text
-# step accumulates micro-batches of 4 into the same batch of 32 (as train.micro_batch_size would)
-FULL_TEXT_MICRO_BATCH = 4
 
 
 def prepare_sample(root: Path) -> tuple[Path, Path]:
@@ -58,22 +55,23 @@ def naive_loss(model, batch):
 def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
     import torch
 
+    from dygenc.ablation import GRIDS, variant_params
     from dygenc.data.datamodule import DyGEncDataModule
     from dygenc.model.checkpoint import build_model
     from dygenc.params import load_params
 
     params = load_params("params.yaml")
+    micro = BATCH
+    if setting == "full_text":  # the components grid's variant, micro-batches included
+        params = variant_params(params, GRIDS["components"]["full_text"])
+        micro = params.train.micro_batch_size
     cfg = params.model
-    if setting == "full_text":
-        cfg = dataclasses.replace(cfg, variant="full_text", temporal_encoding="none", sequence_encoder=False,
-                                  qformer=dataclasses.replace(cfg.qformer, question_aware=False))  # fmt: skip
     if setting == "naive":
         cfg = dataclasses.replace(cfg, attn_implementation="sdpa")
     dm = DyGEncDataModule(shards, embeddings, batch_size=BATCH, max_graphs=cfg.max_graphs, with_text=True)
     dm.setup()
     torch.manual_seed(0)
     model = build_model(cfg, dm.feature_dim, dm.table.dim).train()
-    micro = FULL_TEXT_MICRO_BATCH if setting == "full_text" else BATCH
     micro_batches = dm.batches(dm.questions("train", BATCH * (steps + 1)), micro)
     per_step = BATCH // micro
     groups = [micro_batches[i:i + per_step] for i in range(0, len(micro_batches), per_step)]
