@@ -53,8 +53,8 @@ ROPE_METRICS = {
     "eval/accuracy": 0.523, "eval/accuracy_shuffled_graphs": 0.261,
     "model/compression": 0.0712, "train/seconds": 123.4,
     # also logged by the evaluate stage, and not columns of their own
-    "eval/accuracy_by_type_Average": 0.523, "eval/accuracy_by_type_shuffled_graphs_Interaction": 0.25,
-    "eval/accuracy_by_type_shuffled_graphs_Average": 0.261,
+    "eval/accuracy_by_type_Average": 0.523, "eval/shuffled_graphs_accuracy_by_type_Interaction": 0.25,
+    "eval/shuffled_graphs_accuracy_by_type_Average": 0.261,
 }  # fmt: skip
 # te was evaluated on Interaction and Sequence questions only, and logged no training time
 TE_METRICS = {

@@ -155,9 +155,7 @@ def table(rows: list[dict], title: str) -> str:
     """Markdown table: per question type (STAR's four, else the AGQA categories the runs logged),
     Average, shuffled-graph accuracy, compression, training time."""
     prefix = "eval/accuracy_by_type_"
-    # per-type accuracies only: not the Average, nor the shuffled-graph counterfactual's per type
-    logged = sorted({k[len(prefix):] for r in rows for k in r if k.startswith(prefix)
-                     and not k.startswith(f"{prefix}shuffled_graphs") and k != f"{prefix}Average"})  # fmt: skip
+    logged = sorted({k[len(prefix):] for r in rows for k in r if k.startswith(prefix) and k != f"{prefix}Average"})
     types = list(STAR_TYPES) if not logged or set(logged) <= set(STAR_TYPES) else logged
     header = ["Setup", *types, "Avg.", "Shuffled", "Compr.", "Train s"]
     lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

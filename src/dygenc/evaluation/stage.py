@@ -91,7 +91,7 @@ def evaluate_stage(
     if model.graph_path is not None or params.model.graph_text_in_prompt:
         shuffled = predict(model, dm, shuffled_graphs(main, cfg.shuffle_seed), params, autocast)
         result["accuracy_shuffled_graphs"] = accuracy(shuffled)
-        result["accuracy_by_type_shuffled_graphs"] = accuracy_by_type(shuffled)
+        result["shuffled_graphs_accuracy_by_type"] = accuracy_by_type(shuffled)
     else:  # the graphs play no part: the counterfactual is the model itself
         result["accuracy_shuffled_graphs"] = result["accuracy"]
     if retrieved is not None and cfg.compare_retrieval:
@@ -154,7 +154,7 @@ def write_plots(plots: Path, result: dict, run_id: str | None, params: Params) -
     rows = [{"type": t, "setting": "graphs", "accuracy": v} for t, v in result["accuracy_by_type"].items()
             if isinstance(v, float)]  # fmt: skip
     rows += [{"type": t, "setting": "shuffled graphs", "accuracy": v}
-             for t, v in result.get("accuracy_by_type_shuffled_graphs", {}).items() if isinstance(v, float)]  # fmt: skip
+             for t, v in result.get("shuffled_graphs_accuracy_by_type", {}).items() if isinstance(v, float)]  # fmt: skip
     write_json(plots / "accuracy_by_type.json", rows)
     curves = {"train/loss": "train_loss.csv", "val/loss": "val_loss.csv", "val/accuracy_subset": "val_accuracy.csv"}
     history = {}
