@@ -38,7 +38,7 @@ def loss_of(model, prompts, params, batch, train_mode: bool = False):
     module = DyGEncModule(model, params.train, prompts)  # puts the model in train mode (LoRA dropout)
     if not train_mode:
         model.eval()
-    return module.loss(batch)
+    return module.loss(batch)[0]
 
 
 def test_component_shapes():
@@ -189,17 +189,17 @@ def test_one_training_step_reduces_the_loss_on_a_fixed_batch(tiny_params, data):
     torch.manual_seed(1)
     module = DyGEncModule(model, tiny_params.train, prompts)
     model.eval()  # no dropout: the same function before and after the step
-    before = module.loss(batch)
+    before = module.loss(batch)[0]
     before.backward()
     optimizer.step()
-    assert module.loss(batch).item() < before.item()
+    assert module.loss(batch)[0].item() < before.item()
 
 
 def test_nan_loss_batch_is_skipped_and_counted(tiny_params, data, monkeypatch):
     model, prompts = model_for(tiny_params, data)
     module = DyGEncModule(model, tiny_params.train, prompts)
     monkeypatch.setattr(module, "log", lambda *a, **k: None)
-    monkeypatch.setattr(module, "loss", lambda batch: torch.tensor(float("nan")))
+    monkeypatch.setattr(module, "loss", lambda batch: (torch.tensor(float("nan")), 1))
     loss = module.training_step(small_batch(data, model, prompts), 0)
     assert module.skipped_batches == 1
     assert loss.item() == 0.0 and loss.requires_grad

@@ -61,14 +61,18 @@ def update_accuracy(metric: MeanMetric, logits: Tensor, target: Tensor) -> None:
 
 class GraphAlignmentModule(L.LightningModule):
     """Stage 1: graph path + a linear head into the text encoder's space, trained with InfoNCE
-    against the text embeddings of the batch's candidate answers (answers and choices)."""
+    against the text embeddings of the batch's candidate answers (answers and choices).
+
+    Validation metrics are torchmetrics states, summed over the ranks when they are logged at the end
+    of the epoch: the accuracy is that of the whole split (the loss scores each question against its
+    own batch's candidates, so it depends on how the split is batched)."""
 
     def __init__(self, graph_path: GraphPath, *, graph_dim: int, text_dim: int, params: AlignParams) -> None:
         super().__init__()
         self.graph_path = graph_path
         self.head = nn.Linear(graph_dim, text_dim)
         self.params = params
-        self.train_accuracy, self.val_accuracy = MeanMetric(), MeanMetric()
+        self.train_accuracy, self.val_accuracy, self.val_loss = MeanMetric(), MeanMetric(), MeanMetric()
 
     def scores(self, batch: Batch) -> Tensor:
         """[B, C] cosine similarities / temperature between each question's pooled query tokens and
@@ -79,19 +83,24 @@ class GraphAlignmentModule(L.LightningModule):
         h = F.normalize(self.head(pooled).float(), dim=-1)
         return h @ F.normalize(batch.candidate_emb.float(), dim=-1).T / self.params.temperature
 
-    def _step(self, batch: Batch, stage: str, accuracy: MeanMetric) -> Tensor:
+    def _step(self, batch: Batch, accuracy: MeanMetric) -> Tensor:
         scores = self.scores(batch)
-        loss = F.cross_entropy(scores, batch.answer_index, ignore_index=-1)
         update_accuracy(accuracy, choice_logits(scores, batch), batch.choice_target)
-        self.log(f"{stage}/loss", loss, batch_size=batch.size, prog_bar=True, on_epoch=True, on_step=stage == "align")
-        self.log(f"{stage}/accuracy", accuracy, prog_bar=True, on_epoch=True, on_step=False)
-        return loss
+        return F.cross_entropy(scores, batch.answer_index, ignore_index=-1)
 
     def training_step(self, batch: Batch, batch_idx: int) -> Tensor:
-        return self._step(batch, "align", self.train_accuracy)
+        loss = self._step(batch, self.train_accuracy)
+        self.log("align/loss", loss, batch_size=batch.size, prog_bar=True, on_epoch=True, on_step=True)
+        self.log("align/accuracy", self.train_accuracy, prog_bar=True, on_epoch=True, on_step=False)
+        return loss
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
-        self._step(batch, "align_val", self.val_accuracy)
+        self.val_loss.update(self._step(batch, self.val_accuracy), weight=batch.size)
+
+    def on_validation_epoch_end(self) -> None:
+        # logged here, by every rank: a rank whose share is empty still takes part in the sum
+        self.log("align_val/loss", self.val_loss, prog_bar=True)
+        self.log("align_val/accuracy", self.val_accuracy, prog_bar=True)
 
     def configure_optimizers(self):
         optimizer = torch.optim.AdamW(self.parameters(), lr=self.params.lr, weight_decay=self.params.weight_decay)
@@ -106,23 +115,31 @@ class DyGEncModule(L.LightningModule):
     """Stage 2: the whole model. Cross-entropy on the answer tokens; AdamW with one learning rate for
     the LLM's LoRA / special tokens, one for the graph path and one for the projector; warm-up +
     cosine per optimizer step; greedy accuracy on the first validation questions each epoch. A batch
-    whose loss is not finite is skipped and counted."""
+    whose loss is not finite is skipped and counted.
+
+    The validation loss is the mean over all answer tokens of the split and the accuracy that over
+    its first ``val_accuracy_questions`` questions, both summed over the ranks (torchmetrics) when
+    logged at the end of the epoch, so early stopping and checkpointing see the same value on every
+    rank."""
 
     def __init__(self, model: DyGEnc, params: TrainParams, prompts: PromptBuilder) -> None:
         super().__init__()
         self.model = model
         self.params = params
         self.prompts = prompts
-        self.val_accuracy = MeanMetric()
+        self.val_loss, self.val_accuracy = MeanMetric(), MeanMetric()
         self.skipped_batches = 0
         model.train()  # from_pretrained returns the LLM in eval mode; LoRA dropout must be live
 
-    def loss(self, batch: Batch) -> Tensor:
-        logits = self.model(batch, batch.answer_tokens)
-        return F.cross_entropy(logits.float(), batch.answer_tokens.targets)
+    def loss(self, batch: Batch) -> tuple[Tensor, int]:
+        """The mean cross-entropy over the batch's answer tokens, and their number (the weight that
+        makes a mean over batches, or over ranks, the mean over all tokens of the split)."""
+        logits = self.model(batch, batch.answer_tokens)  # [T, V] at the answer tokens' positions
+        targets = batch.answer_tokens.targets  # [T]
+        return F.cross_entropy(logits.float(), targets), targets.numel()
 
     def training_step(self, batch: Batch, batch_idx: int) -> Tensor:
-        loss = self.loss(batch)
+        loss, _ = self.loss(batch)
         if not torch.isfinite(loss):
             self.skipped_batches += 1
             self.log("train/skipped_batches", float(self.skipped_batches), batch_size=batch.size)
@@ -131,12 +148,18 @@ class DyGEncModule(L.LightningModule):
         return loss
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
-        self.log("val/loss", self.loss(batch), batch_size=batch.size, prog_bar=True, on_epoch=True)
-        if batch_idx * batch.size < self.params.val_accuracy_questions:
+        loss, tokens = self.loss(batch)
+        self.val_loss.update(loss, weight=tokens)
+        subset = torch.tensor([r["position"] < self.params.val_accuracy_questions for r in batch.records])
+        if subset.any():
             ids = self.model.generate(batch, self.params.val_max_new_tokens, self.prompts.stop_ids, self.prompts.pad_id)
             hits = [answer_matches(p, r["answer"]) for p, r in zip(self.prompts.decode(ids), batch.records)]
-            self.val_accuracy.update(torch.tensor(hits, dtype=torch.float32))
-            self.log("val/accuracy_subset", self.val_accuracy, prog_bar=True, on_epoch=True, on_step=False)
+            self.val_accuracy.update(torch.tensor(hits, dtype=torch.float32), weight=subset.float())
+
+    def on_validation_epoch_end(self) -> None:
+        # logged here, by every rank: a rank whose share is empty still takes part in the sum
+        self.log("val/loss", self.val_loss, prog_bar=True)
+        self.log("val/accuracy_subset", self.val_accuracy, prog_bar=True)
 
     def on_train_epoch_end(self) -> None:
         self.log("train/skipped_batches_total", float(self.skipped_batches))

@@ -223,6 +223,7 @@ class Collator:
         record = {
             "question_id": q.question_id,
             "episode_id": sample.episode_id,
+            "position": sample.position,
             "type": q.type,
             "question": q.question,
             "answer": q.answer,

@@ -17,6 +17,10 @@ class DyGEncDataModule(L.LightningDataModule):
     (what a batch holds depends on the stage).
 
     Use with ``Trainer(reload_dataloaders_every_n_epochs=1)`` so that each epoch gets its own shuffle.
+    Under data parallelism each rank streams its share of the trainer's ``global_rank`` /
+    ``world_size`` (see :class:`QuestionStream`): the same order on every rank, padded in training so
+    that every rank takes the same number of steps, disjoint in validation so that the metrics, summed
+    over the ranks, are those of the whole split.
     """
 
     def __init__(
@@ -45,18 +49,31 @@ class DyGEncDataModule(L.LightningDataModule):
         self.train_split = train_split
         self.val_split = val_split
 
-    def stream(self, split: str, shuffle: int = 0, epoch: int = 0) -> QuestionStream:
-        return QuestionStream(f"{self.shards}/{split}", shuffle, self.seed + epoch, by_episode=self.episode_batches)
+    def stream(
+        self, split: str, shuffle: int = 0, epoch: int = 0, *, shared: bool = False, pad: bool = False
+    ) -> QuestionStream:
+        """A split in this epoch's order: whole, or (``shared``) this rank's share of it."""
+        rank, world_size = (self.trainer.global_rank, self.trainer.world_size) if shared and self.trainer else (0, 1)
+        return QuestionStream(
+            f"{self.shards}/{split}",
+            shuffle,
+            self.seed + epoch,
+            by_episode=self.episode_batches,
+            rank=rank,
+            world_size=world_size,
+            pad=pad,
+        )
 
-    def _loader(self, dataset, collate: Collator) -> DataLoader:
+    def loader(self, dataset: QuestionStream, collate: Collator) -> DataLoader:
         return DataLoader(dataset, batch_size=self.batch_size, collate_fn=collate, num_workers=self.num_workers)
 
     def train_dataloader(self) -> DataLoader:
         epoch = self.trainer.current_epoch if self.trainer is not None else 0
-        return self._loader(self.stream(self.train_split, self.shuffle_buffer, epoch), self.train_collate)
+        stream = self.stream(self.train_split, self.shuffle_buffer, epoch, shared=True, pad=True)
+        return self.loader(stream, self.train_collate)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader(self.stream(self.val_split), self.val_collate)
+        return self.loader(self.stream(self.val_split, shared=True), self.val_collate)
 
     def questions(self, split: str, limit: int | None = None) -> list[QuestionSample]:
         """The first ``limit`` questions of a split, in shard order (a fixed subset)."""

@@ -12,9 +12,11 @@ Shards are read by URL: a local folder, or any location WebDataset or fsspec can
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import io
 import json
+import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -186,8 +188,9 @@ def _pipeline(split_dir: str, shuffle: int, seed: int):
     return wds.WebDataset(
         urls,
         shardshuffle=len(urls) if shuffle else False,
-        nodesplitter=wds.split_by_node,
-        workersplitter=wds.split_by_worker,
+        # every rank and worker reads the same order; QuestionStream takes its share by question
+        nodesplitter=None,
+        workersplitter=None,
         empty_check=False,
         seed=seed,
     ).map(decode_sample)
@@ -203,7 +206,8 @@ class QuestionSample:
     """One question with the graphs it reads: what the DataModule batches.
 
     ``frames`` are the question's kept graphs in time order, ``t_norm`` their normalized times and
-    ``lap_pe`` one [num_nodes, k] array per graph.
+    ``lap_pe`` one [num_nodes, k] array per graph; ``position`` is the question's place in the
+    split's order of this epoch (the same on every rank).
     """
 
     episode_id: str
@@ -211,6 +215,7 @@ class QuestionSample:
     frames: list
     t_norm: list[float]
     lap_pe: list[np.ndarray]
+    position: int = 0
 
 
 def expand_questions(episode: Episode, pe: np.ndarray) -> Iterator[QuestionSample]:
@@ -235,18 +240,46 @@ class QuestionStream(torch.utils.data.IterableDataset):
     (the data module passes a new one each epoch): questions, or with ``by_episode`` whole episodes,
     whose questions then follow one another, so that a batch holds few episodes and encodes each of
     their graphs once for all of their questions.
+
+    Under data parallelism every rank reads the same order and keeps its own contiguous share of it
+    (``rank`` of ``world_size``; contiguous, so that episodes stay together): the split is cut by
+    question, not by shard, so a split with fewer shards than ranks is shared too. With ``pad`` every
+    share holds ``ceil(questions / world_size)`` questions, the last ones completed with the first
+    questions of the order, as Lightning's ``DistributedSampler`` does, so that all ranks take the same
+    number of steps; without it (validation) the shares are disjoint and the last may be shorter. A
+    DataLoader worker keeps every ``num_workers``-th question of its rank's share.
     """
 
-    def __init__(self, split_dir: str | Path, shuffle: int = 0, seed: int = 0, by_episode: bool = False):
+    def __init__(
+        self,
+        split_dir: str | Path,
+        shuffle: int = 0,
+        seed: int = 0,
+        by_episode: bool = False,
+        *,
+        rank: int = 0,
+        world_size: int = 1,
+        pad: bool = True,
+    ):
         super().__init__()
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is not in [0, {world_size})")
         self.split_dir = str(split_dir)
         self.shuffle = shuffle
         self.seed = seed
         self.by_episode = by_episode
         self.num_questions = int(read_index(self.split_dir)["questions"])
+        per_rank = math.ceil(self.num_questions / world_size)
+        self.start = rank * per_rank
+        # positions past the end of the order wrap around to its start (padding)
+        self.stop = (
+            self.start + per_rank if pad and self.num_questions else min(self.start + per_rank, self.num_questions)
+        )
+        self.start = min(self.start, self.stop)
 
     def __len__(self) -> int:
-        return self.num_questions
+        """The questions of this rank's share."""
+        return self.stop - self.start
 
     def __iter__(self) -> Iterator[QuestionSample]:
         pipeline = _pipeline(self.split_dir, self.shuffle, self.seed)
@@ -255,7 +288,23 @@ class QuestionStream(torch.utils.data.IterableDataset):
         pipeline = pipeline.compose(_expand_all)
         if self.shuffle and not self.by_episode:
             pipeline = pipeline.shuffle(self.shuffle, initial=self.shuffle, seed=self.seed)
-        yield from pipeline
+        worker = torch.utils.data.get_worker_info()
+        workers, worker_id = (worker.num_workers, worker.id) if worker is not None else (1, 0)
+        n = self.num_questions
+        wrapped = {p % n: p for p in range(max(self.start, n), self.stop)}  # padding: source -> position
+        last_needed = max([min(self.stop, n) - 1, *wrapped])
+        padding: dict[int, QuestionSample] = {}
+        for i, sample in enumerate(pipeline):
+            if self.start <= i < self.stop and (i - self.start) % workers == worker_id:
+                sample.position = i
+                yield sample
+            if i in wrapped:
+                padding[wrapped[i]] = sample
+            if i >= last_needed:
+                break  # the rest of the order belongs to other ranks
+        for position in sorted(padding):
+            if (position - self.start) % workers == worker_id:
+                yield dataclasses.replace(padding[position], position=position % n)
 
 
 def _expand_all(source: Iterable[tuple[Episode, np.ndarray]]) -> Iterator[QuestionSample]:

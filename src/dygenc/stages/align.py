@@ -41,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace, params: Params) -> None:
     result = run(params, args.shards, args.embeddings, args.out, args.metrics)
+    if result is None:  # another rank than 0 of a distributed run
+        return
     if result["enabled"]:
         print(
             f"align: graph path pre-trained for {result['epochs']} epochs in {result['seconds']} s; "
@@ -52,10 +54,10 @@ def main(args: argparse.Namespace, params: Params) -> None:
 
 @torch.no_grad()
 def accuracy_by_type(module: GraphAlignmentModule, dm: DyGEncDataModule) -> dict[str, float]:
-    """Multiple-choice accuracy of the trained graph path on the validation split, per question type."""
+    """Multiple-choice accuracy of the trained graph path on the whole validation split, per question type."""
     module.eval()
     hits: dict[str, list[bool]] = defaultdict(list)
-    for batch in dm.val_dataloader():
+    for batch in dm.loader(dm.stream(dm.val_split), dm.val_collate):
         picked = choice_logits(module.scores(batch), batch).argmax(1).tolist()
         for record, choice, target in zip(batch.records, picked, batch.choice_target.tolist()):
             if target >= 0:
@@ -63,7 +65,11 @@ def accuracy_by_type(module: GraphAlignmentModule, dm: DyGEncDataModule) -> dict
     return {name: sum(h) / len(h) for name, h in sorted(hits.items())}
 
 
-def run(params: Params, shards: str, embeddings: str, out: str | Path, metrics: str | Path | None = None) -> dict:
+def run(
+    params: Params, shards: str, embeddings: str, out: str | Path, metrics: str | Path | None = None
+) -> dict | None:
+    """Trains stage 1 and writes its output; under data parallelism global rank 0 writes and returns
+    the result, the other ranks return ``None``."""
     cfg, model, runtime = params.align, params.model, params.runtime
     result: dict = {"enabled": cfg.enabled}
     if cfg.enabled:
@@ -83,13 +89,16 @@ def run(params: Params, shards: str, embeddings: str, out: str | Path, metrics: 
         )
         graph_path = GraphPath(model, feature_dim=feature_dim, question_dim=table.dim)
         module = GraphAlignmentModule(graph_path, graph_dim=model.graph_dim, text_dim=table.dim, params=cfg)
-        logger = mlflow_logger(params.mlflow, "align", model.variant)
-        logger.log_hyperparams(flatten({"align": to_dict(cfg), "model": model.graph_path_settings()}))
-        log_training_data(logger, shards, data["dataset"])
         # the graph path alone is small: full precision costs little and keeps stage 1 exact
-        trainer = make_trainer(runtime, epochs=cfg.epochs, logger=logger, callbacks=[], clip=1.0, precision="32-true")
+        trainer = make_trainer(runtime, epochs=cfg.epochs, callbacks=[], clip=1.0, precision="32-true")
+        logger = trainer.logger = mlflow_logger(params.mlflow, "align", model.variant)
+        logger.log_hyperparams(flatten({"align": to_dict(cfg), "model": model.graph_path_settings()}))
+        if trainer.is_global_zero:
+            log_training_data(logger, shards, data["dataset"])
         start = time.perf_counter()
         trainer.fit(module, datamodule=dm)
+        if not trainer.is_global_zero:
+            return None
         by_type = accuracy_by_type(module, dm)
         logger.log_metrics({f"align_val/accuracy_{name}": value for name, value in by_type.items()})
         result.update(

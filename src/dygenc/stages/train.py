@@ -45,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace, params: Params) -> None:
     result = run(params, args.shards, args.embeddings, args.out, args.align, args.checkpoints, args.metrics)
+    if result is None:  # another rank than 0 of a distributed run
+        return
     print(
         f"train: {result['variant']} trained {result['epochs']} epochs in {result['train_seconds']} s, best "
         f"validation loss {result['best_val_loss']}; model in {args.out}, MLflow run {result['run_id']}"
@@ -87,10 +89,11 @@ def run(
     align: str | Path | None = None,
     checkpoints: str | Path = "checkpoints/train",
     metrics: str | Path | None = None,
-) -> dict:
+) -> dict | None:
     """Trains, logs to MLflow and exports the best model. An interrupted run restarts from
     ``checkpoints/last.ckpt`` and continues the same MLflow run, as long as params and data are
-    unchanged."""
+    unchanged. Under data parallelism every rank trains (and resumes) alike; global rank 0 alone
+    keeps the checkpoint folder, logs, exports and returns the result, the others return ``None``."""
     t, runtime = params.train, params.runtime
     params.check_choices(["model", "runtime"])  # before any work: this stage reads both sections whole
     L.seed_everything(t.seed, workers=True)
@@ -121,15 +124,26 @@ def run(
     module = DyGEncModule(model, t, prompts)
 
     checkpoints = Path(checkpoints)
+    checkpointing = ModelCheckpoint(
+        dirpath=checkpoints, filename="best", monitor="val/loss", mode="min", save_top_k=1, save_last=True
+    )
+    callbacks = [checkpointing, EarlyStopping("val/loss", patience=t.patience, mode="min"), LearningRateMonitor("step")]
+    trainer = make_trainer(
+        runtime,
+        epochs=t.epochs,
+        callbacks=callbacks,
+        accumulate=t.batch_size // t.micro_batch_size,
+        clip=t.grad_clip,
+        limit_train_batches=t.limit_train_batches,
+    )
     state_file = checkpoints / "resume.json"
     fingerprint = _fingerprint(params, align_info, shards)
     state = load_json(state_file) if state_file.is_file() else {}
+    # every rank decides alike: the others start once rank 0 has written the state (Lightning's
+    # launcher), or read the state rank 0 left from the interrupted run (torchrun, SLURM)
     resume = state.get("fingerprint") == fingerprint and (checkpoints / "last.ckpt").is_file()
-    if not resume:
-        shutil.rmtree(checkpoints, ignore_errors=True)
-    checkpoints.mkdir(parents=True, exist_ok=True)
     cfg = params.mlflow
-    logger = mlflow_logger(
+    logger = trainer.logger = mlflow_logger(
         cfg,
         "train",
         params.model.variant,
@@ -137,11 +151,15 @@ def run(
         tags=cfg.tags,
         run_id=state.get("run_id") if resume else None,
     )
-    write_json(state_file, {"fingerprint": fingerprint, "run_id": logger.run_id})
+    if trainer.is_global_zero:
+        if not resume:
+            shutil.rmtree(checkpoints, ignore_errors=True)
+        checkpoints.mkdir(parents=True, exist_ok=True)
+        write_json(state_file, {"fingerprint": fingerprint, "run_id": logger.run_id})
 
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     total = sum(p.numel() for p in model.parameters())
-    if not resume:
+    if not resume and trainer.is_global_zero:
         logger.log_hyperparams(flatten({name: to_dict(getattr(params, name)) for name in SECTIONS}))
         log_training_data(logger, shards, data["dataset"])
         stage1 = {
@@ -151,26 +169,15 @@ def run(
         if align_info.get("run_id"):
             logger.experiment.set_tag(logger.run_id, "dygenc.align_run_id", align_info["run_id"])
 
-    checkpointing = ModelCheckpoint(
-        dirpath=checkpoints, filename="best", monitor="val/loss", mode="min", save_top_k=1, save_last=True
-    )
-    callbacks = [checkpointing, EarlyStopping("val/loss", patience=t.patience, mode="min"), LearningRateMonitor("step")]
-    trainer = make_trainer(
-        runtime,
-        epochs=t.epochs,
-        logger=logger,
-        callbacks=callbacks,
-        accumulate=t.batch_size // t.micro_batch_size,
-        clip=t.grad_clip,
-        limit_train_batches=t.limit_train_batches,
-    )
     start = time.perf_counter()
     if t.epochs > 0 and trainable > 0:
         trainer.fit(module, datamodule=dm, ckpt_path=str(checkpoints / "last.ckpt") if resume else None)
-        best = checkpointing.best_model_path
-        if best:  # the exported model is the best checkpoint's weights, loaded strictly
-            model.load_trained_state(torch.load(best, map_location="cpu", weights_only=True)["state_dict"], best)
-            logger.experiment.log_artifact(logger.run_id, best, "checkpoints")
+    if not trainer.is_global_zero:
+        return None
+    best = checkpointing.best_model_path
+    if best:  # the exported model is the best checkpoint's weights, loaded strictly
+        model.load_trained_state(torch.load(best, map_location="cpu", weights_only=True)["state_dict"], best)
+        logger.experiment.log_artifact(logger.run_id, best, "checkpoints")
     seconds = time.perf_counter() - start
     result = {
         "variant": params.model.variant,
