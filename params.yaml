@@ -100,6 +100,7 @@ runtime:                        # how and where the model stages run (align, tra
   num_workers: 0
   max_graphs: 256               # longest graph sequence accepted; a longer one is refused
   attn_implementation: auto     # auto: eager on CPU, sdpa on GPU and for full-text prompts
+  gradient_checkpointing: false # train: recompute the LLM's activations in backward (less memory, ~1/3 more compute)
 
 evaluate:
   splits: [test, val]           # the first is the reported split; val chose the checkpoint and the champion

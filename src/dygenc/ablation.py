@@ -17,10 +17,8 @@ import yaml
 
 from dygenc.environment import tool_command, tool_env
 from dygenc.evaluation.metrics import STAR_TYPES
-from dygenc.params import Params, ParamsError, from_dict, overlay_settings, set_dotted, to_dict
+from dygenc.params import PROFILES, Params, ParamsError, from_dict, overlay_settings, set_dotted, to_dict
 from dygenc.tracking import tracking_uri
-
-PROFILES = Path(__file__).resolve().parent / "profiles"
 
 _NO_GRAPH = {
     "model.temporal_encoding": "none",

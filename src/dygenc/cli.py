@@ -1,7 +1,7 @@
 """The ``dygenc`` command: one subcommand per DVC stage, plus the tools around them.
 
-Every subcommand reads ``params.yaml`` (``--params``); its ``-S section.key=value`` overrides single
-values, as ``dvc exp run -S`` does. Only the chosen subcommand's module is imported, so that a DVC
+Every subcommand reads ``params.yaml`` (``--params``), then each ``--profile`` overlay; its
+``-S section.key=value`` overrides single values, as ``dvc exp run -S`` does. Only the chosen subcommand's module is imported, so that a DVC
 stage depends on its own code and nothing of the others'.
 """
 
@@ -36,6 +36,13 @@ COMMANDS = {
 
 def _global_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", default="params.yaml", help="parameters file (default: params.yaml)")
+    parser.add_argument(
+        "--profile",
+        action="append",
+        default=[],
+        metavar="NAME|FILE",
+        help="overlay a packaged profile (paper, paper-gpu) or a YAML file on the parameters (repeatable, in order)",
+    )
 
 
 def overrides(items: list[str]) -> dict:
@@ -83,7 +90,10 @@ def main(argv: list[str] | None = None) -> int:
         from dygenc.params import load_params
 
         applies = getattr(args.module, "OVERRIDES_PARAMS", True)
-        params = load_params(args.params, overrides=overrides(args.set) if applies else None)
+        from dygenc.params import profile_path
+
+        profiles = [profile_path(name) for name in args.profile]
+        params = load_params(args.params, profiles, overrides=overrides(args.set) if applies else None)
         args.module.main(args, params)
     except (DataError, ParamsError, FileNotFoundError) as err:
         print(f"dygenc {args.command}: error: {err}", file=sys.stderr)

@@ -26,6 +26,8 @@ import yaml
 from dygenc.errors import ParamsError
 from dygenc.model.config import ModelConfig
 
+PROFILES = Path(__file__).resolve().parent / "profiles"  # the packaged overlays (paper, paper-gpu)
+
 
 @dataclass
 class SampleParams:
@@ -112,6 +114,7 @@ class RuntimeParams:
     num_workers: int
     max_graphs: int  # longest graph sequence accepted (a longer one is refused, naming the question)
     attn_implementation: str  # auto: eager on CPU for short prompts, sdpa on GPU and for long prompts
+    gradient_checkpointing: bool  # train: the LLM recomputes its activations in backward
 
     CHOICES: ClassVar[dict[str, str]] = {
         "precision": "dygenc.precision:PRECISIONS",
@@ -394,6 +397,17 @@ def load_params(
         return from_dict(values)
     except ParamsError as err:
         raise ParamsError(f"{source}: {err}") from None
+
+
+def profile_path(name: str | Path) -> Path:
+    """A packaged profile by name (``paper`` -> ``profiles/paper.yaml``) or any overlay file."""
+    packaged = PROFILES / f"{name}.yaml"
+    if packaged.is_file():
+        return packaged
+    if Path(name).is_file():
+        return Path(name)
+    known = ", ".join(sorted(p.stem for p in PROFILES.glob("*.yaml")))
+    raise ParamsError(f"no profile {str(name)!r}: neither a packaged profile ({known}) nor a file")
 
 
 def to_dict(section: Any) -> dict:

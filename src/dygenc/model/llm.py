@@ -112,6 +112,14 @@ def add_lora(model: nn.Module, params: LoRAConfig, trainable_token_ids: list[int
     return get_peft_model(model, config)
 
 
+def enable_gradient_checkpointing(llm: nn.Module) -> None:
+    """Keeps only each decoder layer's input for backward and recomputes the layer there (training
+    mode only): activation memory falls from all of a layer's intermediates to one [rows, T, d_llm]
+    tensor per layer, for one more forward pass of the LLM. Non-reentrant checkpointing needs no
+    input that requires grad, so the frozen embeddings need no ``enable_input_require_grads``."""
+    llm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+
+
 @torch.no_grad()
 def text_to_embedding_map(text_vectors: Tensor, token_ids: list[list[int]], llm: nn.Module) -> tuple[Tensor, Tensor]:
     """Least-squares affine map from the text encoder's space to the LLM's input embeddings, fitted

@@ -24,6 +24,7 @@ from dygenc.errors import DataError
 from dygenc.io import load_json, write_json
 from dygenc.model.checkpoint import assert_same_architecture, build_model, save_model
 from dygenc.model.dygenc import DyGEnc
+from dygenc.model.llm import enable_gradient_checkpointing
 from dygenc.params import Params, flatten, to_dict
 from dygenc.precision import resolve_precision
 from dygenc.stages import align as align_stage
@@ -105,6 +106,8 @@ def run(
     )
     if resolve_precision(runtime.precision) == "bf16-mixed":
         model.cast_frozen(torch.bfloat16)
+    if runtime.gradient_checkpointing:
+        enable_gradient_checkpointing(model.llm)
     prompts = PromptBuilder(tokenizer, params.model.system_prompt)
     align_info = start_from_alignment(model, Path(align), table, prompts) if align else {"enabled": False}
 
