@@ -19,6 +19,6 @@ runtime:
   num_workers: 4
 train:
   batch_size: 32                          # the paper's
-  micro_batch_size: 32                    # ~2,100 tokens a step: ~7 GB of activations; 16 leaves room on a 24 GB card
+  micro_batch_size: 32                    # ~2,100 tokens: ~6 GB of activations, ~13 GB in all (README); 16 if a 24 GB card runs out
 evaluate:
   batch_size: 64
