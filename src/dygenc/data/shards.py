@@ -268,14 +268,11 @@ class QuestionStream(torch.utils.data.IterableDataset):
         self.shuffle = shuffle
         self.seed = seed
         self.by_episode = by_episode
-        self.num_questions = int(read_index(self.split_dir)["questions"])
-        per_rank = math.ceil(self.num_questions / world_size)
-        self.start = rank * per_rank
-        # positions past the end of the order wrap around to its start (padding)
-        self.stop = (
-            self.start + per_rank if pad and self.num_questions else min(self.start + per_rank, self.num_questions)
-        )
-        self.start = min(self.start, self.stop)
+        self.num_questions = n = int(read_index(self.split_dir)["questions"])
+        per_rank = math.ceil(n / world_size)
+        start = rank * per_rank
+        # padded, positions past the end of the order wrap around to its start
+        self.start, self.stop = (start, start + per_rank) if pad and n else (min(start, n), min(start + per_rank, n))
 
     def __len__(self) -> int:
         """The questions of this rank's share."""
