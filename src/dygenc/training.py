@@ -159,7 +159,8 @@ class DyGEncModule(L.LightningModule):
     def on_validation_epoch_end(self) -> None:
         # logged here, by every rank: a rank whose share is empty still takes part in the sum
         self.log("val/loss", self.val_loss, prog_bar=True)
-        self.log("val/accuracy_subset", self.val_accuracy, prog_bar=True)
+        if self.params.val_accuracy_questions > 0:
+            self.log("val/accuracy_subset", self.val_accuracy, prog_bar=True)
 
     def on_train_epoch_end(self) -> None:
         self.log("train/skipped_batches_total", float(self.skipped_batches))
