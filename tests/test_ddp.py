@@ -12,10 +12,13 @@ from types import SimpleNamespace
 import pytest
 import torch
 from conftest import TINY_MODEL, project_params
+from safetensors.torch import load_file
 
+from dygenc.cli import main
 from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import LabelTable
+from dygenc.data.prompts import PromptBuilder
 from dygenc.data.shards import QuestionStream
 from dygenc.model.checkpoint import load_model
 from dygenc.model.dygenc import GraphPath
@@ -128,8 +131,6 @@ def test_two_processes_train_align_and_train_as_one(prepared, tiny_llm_dir, tmp_
     aligned = json.loads((tmp_path / "align" / "align.json").read_text())
     graph_path = GraphPath(params.model, feature_dim=aligned["feature_dim"], question_dim=table.dim)
     module = GraphAlignmentModule(graph_path, graph_dim=params.model.graph_dim, text_dim=table.dim, params=params.align)
-    from safetensors.torch import load_file
-
     module.load_state_dict(load_file(str(tmp_path / "align" / "graph_path.safetensors")))
     module.eval()
     val = QuestionStream(prepared["shards"] / "val")
@@ -145,8 +146,6 @@ def test_two_processes_train_align_and_train_as_one(prepared, tiny_llm_dir, tmp_
 
     # stage 2's best validation loss is the whole split's mean over answer tokens
     model, tokenizer, config = load_model(tmp_path / "model", "eager")
-    from dygenc.data.prompts import PromptBuilder
-
     prompts = PromptBuilder(tokenizer, params.model.system_prompt)
     collate = Collator(table, params.model, 256, prompts, ("answer",))
     trained = DyGEncModule(model, params.train, prompts)
@@ -159,8 +158,6 @@ def test_two_processes_train_align_and_train_as_one(prepared, tiny_llm_dir, tmp_
     assert config["train"]["best_val_loss"] == pytest.approx(total / tokens, rel=1e-4)
 
     # the exported model answers
-    from dygenc.cli import main
-
     episode = params_file.parent / "examples" / "episode.jsonl"
     assert (
         main([*common, "answer", "--model", str(tmp_path / "model"), "--episode", str(episode), "--format", "jsonl"])
