@@ -172,6 +172,8 @@ stages:
       - retrieval
       - runtime.precision
       - runtime.attn_implementation
+      - runtime.merge_lora
+      - runtime.greedy_loop
       - runtime.max_graphs
       - mlflow.tracking_uri
     outs:
@@ -235,6 +237,8 @@ stages:
       - evaluate.max_new_tokens
       - runtime.precision
       - runtime.attn_implementation
+      - runtime.merge_lora
+      - runtime.greedy_loop
       - runtime.max_graphs
       - mlflow.tracking_uri
     outs:

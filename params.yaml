@@ -100,6 +100,8 @@ runtime:                        # how and where the model stages run (align, tra
   num_workers: 0
   max_graphs: 256               # longest graph sequence accepted; a longer one is refused
   attn_implementation: auto     # auto: eager on CPU, sdpa on GPU and for full-text prompts
+  merge_lora: true              # answering and evaluation fold LoRA into the LLM's weights at load (false: adapter beside them)
+  greedy_loop: true             # greedy decoding as one forward per token over the KV cache (false: HF generate; same tokens)
 
 evaluate:
   splits: [test, val]           # the first is the reported split; val chose the checkpoint and the champion

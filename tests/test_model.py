@@ -3,7 +3,7 @@ import math
 
 import pytest
 import torch
-from conftest import SampleData, project_params
+from conftest import TINY_MODEL, SampleData, project_params, save_tiny_llm
 
 from dygenc.data.prompts import PromptBuilder
 from dygenc.errors import DataError, ParamsError
@@ -337,3 +337,48 @@ def test_packaged_smollm2_runs_a_forward_pass_with_soft_tokens(data):
     model.eval()
     answers = prompts.decode(model.generate(batch, 4, prompts.stop_ids, prompts.pad_id))
     assert len(answers) == 2 and all(isinstance(a, str) for a in answers)
+
+
+def _trained_looking(model) -> None:
+    """Moves the adapter and the graph-token rows off their zero start, as training does."""
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for name, p in model.llm.named_parameters():
+            if "lora_B" in name or "trainable_tokens_delta" in name:
+                p.normal_(0.0, 0.05)
+
+
+@pytest.mark.parametrize(
+    "llm", ["tiny", pytest.param("packaged", marks=pytest.mark.slow)], ids=["tiny-llm", "packaged-smollm2"]
+)
+def test_merged_greedy_loop_answers_token_for_token_as_generate(data, tmp_path, llm):
+    if llm == "tiny":  # wide initial weights: varied tokens instead of one repeated token
+        params = project_params(**TINY_MODEL, **{"model.llm": str(save_tiny_llm(tmp_path / "llm", 0.5))})
+    else:
+        params = project_params(**{"model.num_query_tokens": 2})
+    model, prompts = model_for(params, data)
+    _trained_looking(model)
+    info = {
+        "feature_dim": data.feature_dim,
+        "question_dim": data.table.dim,
+        "text_encoder": "x",
+        "text_encoder_dtype": "float64",
+        "lap_pe_k": 4,
+    }
+    save_model(tmp_path / "model", model, info)
+    reference, _, _ = load_model(tmp_path / "model", "eager", merge_lora=False)
+    batch = small_batch(data, reference, prompts, n=6)  # prompts of several lengths: left padding
+    assert not batch.prompt_tokens.attention_mask.all()
+    first = reference.generate(batch, 8, prompts.stop_ids, prompts.pad_id, loop=False)
+    # stop tokens that rows meet at different steps, so some rows finish while others go on
+    stops = sorted({int(first[0, 2]), int(first[1, 0]), *prompts.stop_ids})
+    want = reference.generate(batch, 8, stops, prompts.pad_id, loop=False)
+    assert (want == prompts.pad_id).any() and want.shape[1] > 1
+    single = small_batch(data, reference, prompts, n=1)  # batch 1: no padding, no mask
+    want_single = reference.generate(single, 8, stops, prompts.pad_id, loop=False)
+    for attention in ("eager", "sdpa"):
+        fast, _, _ = load_model(tmp_path / "model", attention, merge_lora=True)
+        assert not any("lora" in name for name, _ in fast.named_parameters())
+        assert torch.equal(fast.generate(batch, 8, stops, prompts.pad_id), want), attention
+        assert torch.equal(fast.generate(single, 8, stops, prompts.pad_id), want_single), attention
+    assert torch.equal(reference.generate(batch, 8, stops, prompts.pad_id), want)  # the loop over the adapter

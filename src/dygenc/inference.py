@@ -30,11 +30,21 @@ class AnswerSettings:
     max_graphs: int
     attn_implementation: str
     precision: str
+    merge_lora: bool
+    greedy_loop: bool
 
     @classmethod
     def from_params(cls, params: Params) -> AnswerSettings:
         r = params.runtime
-        return cls(params.retrieval, params.evaluate.max_new_tokens, r.max_graphs, r.attn_implementation, r.precision)
+        return cls(
+            params.retrieval,
+            params.evaluate.max_new_tokens,
+            r.max_graphs,
+            r.attn_implementation,
+            r.precision,
+            r.merge_lora,
+            r.greedy_loop,
+        )
 
 
 class Answerer:
@@ -45,7 +55,7 @@ class Answerer:
     """
 
     def __init__(self, model_dir: str | Path, settings: AnswerSettings) -> None:
-        self.model, tokenizer, self.config = load_model(model_dir, settings.attn_implementation)
+        self.model, tokenizer, self.config = load_model(model_dir, settings.attn_implementation, settings.merge_lora)
         self.settings = settings
         self.prompts = PromptBuilder(tokenizer, self.model.config.system_prompt)
         self.lap_pe_k = int(self.config["lap_pe_k"])
@@ -82,7 +92,13 @@ class Answerer:
             samples = [retrieve(s, table, self.settings.retrieval) for s in samples]
         batch = Collator(table, self.model.config, cap, self.prompts, ("prompt",))(samples)
         with self.autocast():
-            ids = self.model.generate(batch, self.settings.max_new_tokens, self.prompts.stop_ids, self.prompts.pad_id)
+            ids = self.model.generate(
+                batch,
+                self.settings.max_new_tokens,
+                self.prompts.stop_ids,
+                self.prompts.pad_id,
+                loop=self.settings.greedy_loop,
+            )
         return [
             {"episode_id": episode_id, "question": s.question.question, "answer": a}
             for s, a in zip(samples, self.prompts.decode(ids))

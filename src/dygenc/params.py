@@ -112,6 +112,8 @@ class RuntimeParams:
     num_workers: int
     max_graphs: int  # longest graph sequence accepted (a longer one is refused, naming the question)
     attn_implementation: str  # auto: eager on CPU for short prompts, sdpa on GPU and for long prompts
+    merge_lora: bool  # answering / evaluation load the LLM with the LoRA adapter folded into its weights
+    greedy_loop: bool  # greedy decoding by a plain loop over the KV cache (false: Hugging Face generate)
 
     CHOICES: ClassVar[dict[str, str]] = {
         "precision": "dygenc.precision:PRECISIONS",

@@ -64,8 +64,12 @@ def model_config(values: dict, source: str) -> ModelConfig:
         raise DataError(f"{source}: {err}") from None
 
 
-def load_model(model_dir: str | os.PathLike, attn_implementation: str):
-    """A trained model in eval mode, its tokenizer, and its config (the folder's record, authoritative)."""
+def load_model(model_dir: str | os.PathLike, attn_implementation: str, merge_lora: bool = False):
+    """A trained model in eval mode, its tokenizer, and its config (the folder's record, authoritative).
+
+    ``merge_lora`` folds the LoRA adapter and the trained graph-token rows into the LLM's weights
+    (inference only: the merged model computes the same function with one matrix product per
+    projection instead of three)."""
     config = read_config(model_dir)
     model, tokenizer = build_model(
         model_config(config["model"], f"{model_dir}/{CONFIG_FILE}"),
@@ -75,6 +79,8 @@ def load_model(model_dir: str | os.PathLike, attn_implementation: str):
     )
     weights = load_file(str(Path(model_dir) / WEIGHTS_FILE))
     model.load_trained_state(weights, str(Path(model_dir) / WEIGHTS_FILE))
+    if merge_lora and hasattr(model.llm, "merge_and_unload"):
+        model.llm = model.llm.merge_and_unload()
     return model.eval(), tokenizer, config
 
 

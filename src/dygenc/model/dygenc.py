@@ -25,7 +25,7 @@ from dygenc.data.prompts import TokenBatch
 from dygenc.errors import ParamsError
 from dygenc.model.config import ModelConfig
 from dygenc.model.graph_encoder import GraphTransformer
-from dygenc.model.llm import text_to_embedding_map
+from dygenc.model.llm import greedy_decode, text_to_embedding_map
 from dygenc.model.projector import Projector
 from dygenc.model.qformer import QFormer
 from dygenc.model.temporal import FrameContext, build_temporal_encoding
@@ -163,11 +163,22 @@ class DyGEnc(nn.Module):
 
     @torch.no_grad()
     def generate(
-        self, batch: Batch, max_new_tokens: int, stop_ids: list[int], pad_id: int, soft: Tensor | None = None
+        self,
+        batch: Batch,
+        max_new_tokens: int,
+        stop_ids: list[int],
+        pad_id: int,
+        soft: Tensor | None = None,
+        loop: bool = True,
     ) -> Tensor:
-        """Greedy answers: generated token ids [B, <= max_new_tokens] for ``batch.prompt_tokens``."""
+        """Greedy answers: generated token ids [B, <= max_new_tokens] for ``batch.prompt_tokens``, each
+        row ending at its first stop token and ``pad_id`` after it. ``loop`` decodes with
+        :func:`greedy_decode` (one forward per token over the KV cache); ``loop=False`` with Hugging
+        Face ``generate``, the reference it matches token for token."""
         tokens = batch.prompt_tokens
         embeds = self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft)
+        if loop:
+            return greedy_decode(self._base, embeds, tokens.attention_mask, max_new_tokens, stop_ids, pad_id)
         return self.llm.generate(
             inputs_embeds=embeds,
             attention_mask=tokens.attention_mask,

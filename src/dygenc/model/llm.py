@@ -124,3 +124,46 @@ def text_to_embedding_map(text_vectors: Tensor, token_ids: list[list[int]], llm:
     x = torch.cat([text_vectors.float(), torch.ones(len(token_ids), 1)], dim=1)
     solution = torch.linalg.lstsq(x, targets, driver="gelsd").solution  # [text dim + 1, d_llm]
     return solution[:-1], solution[-1]
+
+
+@torch.no_grad()
+def greedy_decode(
+    llm: nn.Module, embeds: Tensor, attention_mask: Tensor, max_new_tokens: int, stop_ids: list[int], pad_id: int
+) -> Tensor:
+    """What ``llm.generate(inputs_embeds=..., do_sample=False)`` returns, without its per-token
+    machinery (logits processors, stopping criteria objects, input preparation): a 135M model with 30
+    layers spends its time on Python and kernel launches per token, not on arithmetic.
+
+    embeds: [B, T, d] left-padded prompts; attention_mask: [B, T] -> ids [B, <= max_new_tokens], a
+    finished row continued with ``pad_id``. Positions follow ``generate``: the mask's running count.
+    """
+    from transformers import DynamicCache
+
+    rows = embeds.shape[0]
+    mask = attention_mask.long()
+    position = (mask.cumsum(-1) - 1).masked_fill(mask == 0, 0)
+    full = bool(mask.all())  # no padding: no mask at all, as generate does
+    stop = torch.tensor(stop_ids, device=embeds.device)
+    done = torch.zeros(rows, dtype=torch.bool, device=embeds.device)
+    cache = DynamicCache(config=llm.config)
+    step: dict[str, Tensor] = {"inputs_embeds": embeds}
+    out = []
+    for _ in range(max_new_tokens):
+        logits = llm(
+            **step,
+            attention_mask=None if full else mask,
+            position_ids=position,
+            cache=cache,
+            use_cache=True,
+            logits_to_keep=1,
+        ).logits[:, -1]
+        ids = logits.argmax(-1).masked_fill(done, pad_id)  # [B]
+        out.append(ids)
+        done |= torch.isin(ids, stop)
+        if bool(done.all()):
+            break
+        step = {"input_ids": ids[:, None]}
+        position = position[:, -1:] + 1
+        if not full:
+            mask = torch.cat([mask, mask.new_ones(rows, 1)], dim=1)
+    return torch.stack(out, dim=1)

@@ -79,6 +79,7 @@ def predict(
     samples: list[QuestionSample],
     cfg: EvaluateParams,
     autocast,
+    loop: bool,
 ) -> list[dict]:
     """One record per question: its ids, type, categories, answer, token counts, the greedy
     prediction and its length in tokens, and the best-scoring choice."""
@@ -86,7 +87,7 @@ def predict(
     for batch in batches(samples, collate, cfg.batch_size):
         with autocast():
             soft = model.soft_tokens(batch)
-            ids = model.generate(batch, cfg.max_new_tokens, prompts.stop_ids, prompts.pad_id, soft)
+            ids = model.generate(batch, cfg.max_new_tokens, prompts.stop_ids, prompts.pad_id, soft, loop)
             best = choice_scores(model, batch, soft)
         lengths = [next((i for i, t in enumerate(row) if t in prompts.stop_ids), len(row)) for row in ids.tolist()]
         for record, prediction, n, choice in zip(batch.records, prompts.decode(ids), lengths, best):
@@ -140,7 +141,7 @@ def run(
     figure), the short ``summary`` that `dvc metrics show` prints, and DVC plot data."""
     start = time.perf_counter()
     cfg, runtime = params.evaluate, params.runtime
-    model, tokenizer, config = load_model(model_dir, runtime.attn_implementation)
+    model, tokenizer, config = load_model(model_dir, runtime.attn_implementation, runtime.merge_lora)
     autocast = inference_autocast(model, runtime.precision)
     table = LabelTable.load(embeddings)
     prompts = PromptBuilder(tokenizer, model.config.system_prompt)
@@ -162,10 +163,12 @@ def run(
         if params.retrieval.enabled or (split == reported and cfg.compare_retrieval):
             retrieved = [retrieve(s, table, params.retrieval, stats) for s in samples]
         answered = retrieved if params.retrieval.enabled else samples
-        records = predict(model, prompts, collate, answered, cfg, autocast)
+        records = predict(model, prompts, collate, answered, cfg, autocast, runtime.greedy_loop)
         # without graphs the counterfactual is the model itself
         shuffled = (
-            predict(model, prompts, collate, shuffled_graphs(answered, cfg.shuffle_seed), cfg, autocast)
+            predict(
+                model, prompts, collate, shuffled_graphs(answered, cfg.shuffle_seed), cfg, autocast, runtime.greedy_loop
+            )
             if reads_graphs
             else records
         )
@@ -182,7 +185,15 @@ def run(
             "compression": graph / max(1e-9, full_text),
         }
         if split == reported and cfg.compare_retrieval and retrieved is not None:
-            other = predict(model, prompts, collate, samples if params.retrieval.enabled else retrieved, cfg, autocast)
+            other = predict(
+                model,
+                prompts,
+                collate,
+                samples if params.retrieval.enabled else retrieved,
+                cfg,
+                autocast,
+                runtime.greedy_loop,
+            )
             on, off = (records, other) if params.retrieval.enabled else (other, records)
             result[split]["retrieval"] = {
                 "enabled": params.retrieval.enabled,
