@@ -1,10 +1,14 @@
-"""Benchmark of answering: latency per question at batch 1 (p50 / p95) and batched throughput, with
-and without PCST subgraph retrieval, on the packaged SmolLM2.
+"""Benchmark of answering: latency per question at batch 1 (p50 / p95) and batched throughput,
+through the Python API and through the served model, for the reference decoding path (the adapter
+beside the LLM, Hugging Face ``generate``) and the fast one (LoRA merged at load, a plain greedy
+loop over the KV cache), all in one run so that their ratios hold on a shared, noisy machine.
 
-It answers validation questions of the embedded sample with a trained model folder (default
+It answers questions of a split of the shards with a trained model folder (default
 ``artifacts/model``, written by ``make demo``), through the same path as ``dygenc answer`` (label
-embedding through the cache, Laplacian PE, optional retrieval, greedy decoding). Figures are printed
-and written as JSON to ``--out``.
+embedding through the cache, Laplacian PE, optional retrieval, greedy decoding). The served rows
+start ``dygenc serve`` (``mlflow models serve``) on a pyfunc model folder written from the same
+model with each path's settings and time sequential HTTP requests to it, warm. Figures are
+printed and written as JSON to ``--out``.
 
 Run from the repository root after ``make demo``:
 
@@ -14,20 +18,38 @@ Run from the repository root after ``make demo``:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
+import functools
+import json
 import os
 import platform
+import socket
+import subprocess
 import sys
+import tempfile
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from dygenc.data.episodes import episode_record
 from dygenc.data.shards import iter_episodes
 from dygenc.inference import Answerer, AnswerSettings
 from dygenc.io import write_json
 from dygenc.params import load_params
+from dygenc.registry import save_pyfunc
+
+# (name, merge_lora, greedy_loop, attention): the reference, each lever alone, and the fast path
+PATHS = [
+    ("reference", False, False, "eager"),
+    ("merged LoRA", True, False, "eager"),
+    ("greedy loop", False, True, "eager"),
+    ("merged + loop", True, True, "eager"),
+    ("merged + loop, sdpa", True, True, "sdpa"),
+]
 
 
 def questions(shards: Path, split: str, limit: int) -> list[tuple[dict, str]]:
@@ -42,31 +64,72 @@ def questions(shards: Path, split: str, limit: int) -> list[tuple[dict, str]]:
     return pairs
 
 
-def measure(answerer: Answerer, pairs, batch: int, retrieval: bool) -> dict:
-    answerer.answer(pairs[0][0], [pairs[0][1]], retrieval=retrieval)  # warm-up
-    latencies = []
+def by_episode(pairs, batch: int) -> list[tuple[dict, list[str]]]:
+    """Questions about one episode in chunks of at most ``batch``: what goes through the model together."""
+    grouped: dict[str, tuple[dict, list[str]]] = {}
+    for episode, question in pairs:
+        grouped.setdefault(episode["episode_id"], (episode, []))[1].append(question)
+    return [(e, asked[i : i + batch]) for e, asked in grouped.values() for i in range(0, len(asked), batch)]
+
+
+def timed(call, pairs, batch: int) -> tuple[dict, list[list[str]]]:
+    """Latency of ``call(episode, questions)`` at batch 1 and throughput batched, and the answers."""
+    call(pairs[0][0], [pairs[0][1]])  # warm-up
+    latencies, answers = [], []
     for episode, question in pairs:
         start = time.perf_counter()
-        answerer.answer(episode, [question], retrieval=retrieval)
+        answers.append(call(episode, [question]))
         latencies.append(time.perf_counter() - start)
-    # batched: questions about one episode go through the model together
-    by_episode: dict[str, tuple[dict, list[str]]] = {}
-    for episode, question in pairs:
-        by_episode.setdefault(episode["episode_id"], (episode, []))[1].append(question)
     start = time.perf_counter()
-    answered = 0
-    for episode, asked in by_episode.values():
-        for i in range(0, len(asked), batch):
-            answered += len(answerer.answer(episode, asked[i : i + batch], retrieval=retrieval))
-    batched_seconds = time.perf_counter() - start
+    answered = sum(len(call(episode, asked)) for episode, asked in by_episode(pairs, batch))
     return {
-        "retrieval": retrieval,
         "latency_p50_ms": float(np.percentile(latencies, 50) * 1000),
         "latency_p95_ms": float(np.percentile(latencies, 95) * 1000),
         "batch1_questions_per_s": len(latencies) / sum(latencies),
-        "batched_questions_per_s": answered / batched_seconds,
+        "batched_questions_per_s": answered / (time.perf_counter() - start),
         "questions": len(pairs),
-    }
+    }, [[a["answer"] for a in row] for row in answers]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def served(model_dir: str, params: str, settings: AnswerSettings, workers: int, pairs, batch: int):
+    """Serves the model with ``settings`` through ``dygenc serve`` and times sequential requests."""
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "pyfunc"
+        save_pyfunc(folder, model_dir, settings)
+        port = free_port()
+        command = [Path(sys.executable).parent / "dygenc", "--params", params, "serve", "--model", str(folder)]
+        command += ["--port", str(port), "--workers", str(workers)]
+        server = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            url = f"http://127.0.0.1:{port}"
+            deadline = time.monotonic() + 300
+            while True:
+                try:
+                    urllib.request.urlopen(url + "/ping", timeout=5)
+                    break
+                except OSError:
+                    if server.poll() is not None or time.monotonic() > deadline:
+                        raise RuntimeError(f"`{' '.join(map(str, command))}` did not start serving") from None
+                    time.sleep(1)
+
+            def call(episode: dict, asked: list[str]) -> list[dict]:
+                body = json.dumps({"dataframe_records": [{"episode": episode, "question": q} for q in asked]})
+                request = urllib.request.Request(
+                    url + "/invocations", body.encode(), {"Content-Type": "application/json"}
+                )
+                with urllib.request.urlopen(request, timeout=60) as response:
+                    return json.load(response)["predictions"]
+
+            return timed(call, pairs, batch)
+        finally:
+            server.terminate()
+            server.wait()
 
 
 def main() -> None:
@@ -77,25 +140,58 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--questions", type=int, default=40)
     parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--threads", type=int, nargs="+", default=[torch.get_num_threads()], help="torch threads")
+    parser.add_argument("--serve-workers", type=int, nargs="+", default=[1], help="workers of the served fast path")
     parser.add_argument("--out", default="benchmarks/results/answer.json")
     args = parser.parse_args()
-    answerer = Answerer(args.model, AnswerSettings.from_params(load_params(args.params)))
+    params = load_params(args.params)
+    base = AnswerSettings.from_params(params)
     pairs = questions(Path(args.shards), args.split, args.questions)
-    results = [measure(answerer, pairs, args.batch, retrieval) for retrieval in (False, True)]
+    load = os.getloadavg()[0]
+    rows, reference = [], None
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for name, merge, loop, attention in PATHS:
+            settings = dataclasses.replace(base, merge_lora=merge, greedy_loop=loop, attn_implementation=attention)
+            answer = functools.partial(Answerer(args.model, settings).answer, retrieval=False)
+            figures, answers = timed(answer, pairs, args.batch)
+            reference = answers if reference is None else reference
+            print(f"api {name}, {threads} threads: p50 {figures['latency_p50_ms']:.0f} ms", flush=True)
+            rows.append(
+                {"via": "api", "path": name, "threads": threads, **figures, "same_answers": answers == reference}
+            )
+    torch.set_num_threads(args.threads[0])
+    fast = dataclasses.replace(base, merge_lora=True, greedy_loop=True)
+    reference_settings = dataclasses.replace(base, merge_lora=False, greedy_loop=False, attn_implementation="eager")
+    for name, settings, workers in [
+        ("reference", reference_settings, 1),
+        *[("merged + loop (params.yaml)", fast, w) for w in args.serve_workers],
+    ]:
+        figures, answers = served(args.model, args.params, settings, workers, pairs, args.batch)
+        print(f"serve {name}, {workers} workers: p50 {figures['latency_p50_ms']:.0f} ms", flush=True)
+        rows.append({"via": "serve", "path": name, "workers": workers, **figures, "same_answers": answers == reference})
+    for row in rows:  # against the reference of the same route
+        ref = next(r for r in rows if r["via"] == row["via"] and r["path"] == "reference")
+        row["p50_speedup"] = ref["latency_p50_ms"] / row["latency_p50_ms"]
     report = {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine()},
+        "load_average_1min": {"start": load, "end": os.getloadavg()[0]},
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "model": args.model,
-        "llm": answerer.model.config.llm,
-        "results": results,
+        "llm": params.model.llm,
+        "rows": rows,
     }
-    print(f"{'retrieval':<10} {'p50 ms':>8} {'p95 ms':>8} {'q/s batch 1':>12} {'q/s batched':>12}")
-    for r in results:
+    print(
+        f"{'via':<6} {'path':<28} {'thr/w':>5} {'p50 ms':>7} {'p95 ms':>7} {'q/s b1':>7} {'q/s bat':>8} {'x p50':>6} same"
+    )
+    for r in rows:
         print(
-            f"{str(r['retrieval']):<10} {r['latency_p50_ms']:>8.0f} {r['latency_p95_ms']:>8.0f} "
-            f"{r['batch1_questions_per_s']:>12.2f} {r['batched_questions_per_s']:>12.2f}"
+            f"{r['via']:<6} {r['path']:<28} {r.get('threads', r.get('workers')):>5} {r['latency_p50_ms']:>7.0f} "
+            f"{r['latency_p95_ms']:>7.0f} {r['batch1_questions_per_s']:>7.2f} {r['batched_questions_per_s']:>8.2f} "
+            f"{r['p50_speedup']:>6.2f} {r['same_answers']}"
         )
+    print(f"load average (1 min): {load:.1f} at the start, {report['load_average_1min']['end']:.1f} at the end")
     write_json(args.out, report)
     print(f"written to {args.out}")
 

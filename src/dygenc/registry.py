@@ -80,6 +80,8 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
 
         settings = load_json(context.artifacts["answering"])
         settings["retrieval"] = RetrievalParams(**settings["retrieval"])
+        for key in ("merge_lora", "greedy_loop"):  # a version registered before these settings decodes as then
+            settings.setdefault(key, False)
         self.answerer = Answerer(context.artifacts["model"], AnswerSettings(**settings))
 
     def predict(self, context, model_input: Any, params: dict | None = None) -> list[dict]:
@@ -89,28 +91,42 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
             raise MlflowException(str(err), INVALID_PARAMETER_VALUE) from None
 
 
+def _pyfunc_spec(model_dir: str | Path, settings, tmp: str) -> dict:
+    """The arguments of ``mlflow.pyfunc.log_model`` / ``save_model`` for a trained model folder that
+    answers with ``settings`` (an :class:`~dygenc.inference.AnswerSettings`)."""
+    answering = Path(tmp) / "answering.json"
+    write_json(answering, dataclasses.asdict(settings))
+    # Episodes are nested and vary in shape: no input schema, only the call's parameters.
+    signature = ModelSignature(
+        inputs=None, outputs=None, params=ParamSchema([ParamSpec("retrieval", "boolean", False)])
+    )
+    return {
+        "python_model": DyGEncPyfunc(),
+        "artifacts": {"model": str(model_dir), "answering": str(answering)},
+        "code_paths": [str(PACKAGE_DIR)],
+        "pip_requirements": _requirements(),
+        "signature": signature,
+    }
+
+
 def log_pyfunc(model_dir: str | Path, run_id: str, params: Params) -> str:
     """Logs the trained model to the run as an MLflow pyfunc model, with the settings it answers
     with (those of the evaluation); returns its model URI."""
     from dygenc.inference import AnswerSettings
 
     mlflow.set_tracking_uri(tracking_uri(params.mlflow))
-    # Episodes are nested and vary in shape: no input schema, only the call's parameters.
-    signature = ModelSignature(
-        inputs=None, outputs=None, params=ParamSchema([ParamSpec("retrieval", "boolean", False)])
-    )
     with tempfile.TemporaryDirectory() as tmp, mlflow.start_run(run_id=run_id):
-        answering = Path(tmp) / "answering.json"
-        write_json(answering, dataclasses.asdict(AnswerSettings.from_params(params)))
         info = mlflow.pyfunc.log_model(
-            name="dygenc",
-            python_model=DyGEncPyfunc(),
-            artifacts={"model": str(model_dir), "answering": str(answering)},
-            code_paths=[str(PACKAGE_DIR)],
-            pip_requirements=_requirements(),
-            signature=signature,
+            name="dygenc", **_pyfunc_spec(model_dir, AnswerSettings.from_params(params), tmp)
         )
     return info.model_uri
+
+
+def save_pyfunc(out: str | Path, model_dir: str | Path, settings) -> None:
+    """Writes the pyfunc model that :func:`log_pyfunc` logs to the folder ``out`` instead (served
+    with ``dygenc serve --model out``), answering with ``settings``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        mlflow.pyfunc.save_model(str(out), **_pyfunc_spec(model_dir, settings, tmp))
 
 
 def load_registered(uri: str, params: Params) -> Predictor:
