@@ -154,6 +154,9 @@ def main() -> None:
         for name, merge, loop, attention in PATHS:
             settings = dataclasses.replace(base, merge_lora=merge, greedy_loop=loop, attn_implementation=attention)
             answer = functools.partial(Answerer(args.model, settings).answer, retrieval=False)
+            if reference is None:  # fill the embedding cache first: every path then reads the same vectors
+                for episode, question in pairs:
+                    answer(episode, [question])
             figures, answers = timed(answer, pairs, args.batch)
             reference = answers if reference is None else reference
             print(f"api {name}, {threads} threads: p50 {figures['latency_p50_ms']:.0f} ms", flush=True)
