@@ -147,6 +147,7 @@ stages:
       - src/dygenc/errors.py
       - src/dygenc/io.py
       - src/dygenc/params.py
+      - src/dygenc/grounding.py
       - src/dygenc/precision.py
       - src/dygenc/retrieval.py
       - src/dygenc/tracking.py
@@ -170,6 +171,7 @@ stages:
     params:
       - evaluate
       - retrieval
+      - grounding
       - runtime.precision
       - runtime.attn_implementation
       - runtime.max_graphs
@@ -207,6 +209,7 @@ stages:
       - metrics/eval.json
       - src/dygenc/cli.py
       - src/dygenc/errors.py
+      - src/dygenc/grounding.py
       - src/dygenc/inference.py
       - src/dygenc/io.py
       - src/dygenc/params.py
@@ -232,6 +235,7 @@ stages:
     params:
       - registry
       - retrieval
+      - grounding
       - evaluate.max_new_tokens
       - runtime.precision
       - runtime.attn_implementation

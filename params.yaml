@@ -8,6 +8,7 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
   train_questions: 2000
   val_questions: 400            # early stopping, the best checkpoint, the champion gate
   test_questions: 400           # the reported figures: never used to choose anything
+  novel_questions: 200          # each of test_novel_objects / test_novel_verbs: held-out object / verb words (0: none)
   questions_per_type: 2         # at most this many questions of each type per episode
 
 prepare:
@@ -16,6 +17,8 @@ prepare:
     train: train        # STAR: {train: train, val: train, test: val} (STAR's test answers are hidden)
     val: val            # AGQA: {train: train, val: train, test: test} (AGQA has no val split)
     test: test
+    test_novel_objects: test_novel_objects   # the sample's open-vocabulary splits (sample.novel_questions)
+    test_novel_verbs: test_novel_verbs
   val_fraction: 0.1     # where val and train read one raw split: the share of its videos val takes
   max_graphs: 60        # questions with more unique graphs are dropped from the capped splits
   capped_splits: [train, val]
@@ -101,8 +104,12 @@ runtime:                        # how and where the model stages run (align, tra
   max_graphs: 256               # longest graph sequence accepted; a longer one is refused
   attn_implementation: auto     # auto: eager on CPU, sdpa on GPU and for full-text prompts
 
+grounding:                      # evaluate and answer: the answer's object mapped onto the episode's own node labels
+  enabled: false                # false: the answer as generated (the paper)
+  min_similarity: 0.3           # MiniLM cosine a label needs to replace an answer that names no label of the episode
+
 evaluate:
-  splits: [test, val]           # the first is the reported split; val chose the checkpoint and the champion
+  splits: [test, test_novel_objects, test_novel_verbs, val]   # the first is the reported split; val chose the checkpoint and the champion
   limit_questions: null         # evaluate on the first N questions only (costly variants)
   batch_size: 32
   max_new_tokens: 20

@@ -23,6 +23,8 @@ def pipeline(tmp_path_factory):
                 "sample.val_questions=20",
                 "-S",
                 "sample.test_questions=20",
+                "-S",
+                "sample.novel_questions=8",
             ]
         )
         == 0

@@ -155,14 +155,15 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     )
     saved = json.loads((tmp_path / "metrics" / "eval.json").read_text())
     assert saved == json.loads(json.dumps(result))
-    assert saved["split"] == "test" and saved["splits"] == ["test", "val"]
+    assert saved["split"] == "test" and saved["splits"] == ["test", "test_novel_objects", "test_novel_verbs", "val"]
     test, val = saved["test"], saved["val"]
     for key in ("metrics", "by_type", "shuffled_graphs", "n_questions", "llm_input_tokens", "text", "retrieval"):
         assert key in test, key
     assert {"bleu", "meteor", "bertscore"} <= set(test["text"])
     assert "retrieval" not in val and "text" not in val  # on the reported split only
     four = {"accuracy", "exact_match", "multiple_choice_accuracy", "hedged"}
-    for block in (test, val):
+    novel = [saved["test_novel_objects"], saved["test_novel_verbs"]]
+    for block in (test, val, *novel):
         assert four <= set(block["metrics"]) and four <= set(block["shuffled_graphs"]["metrics"])
         assert set(block["by_type"]) == four and set(block["shuffled_graphs"]["by_type"]) == four
         assert set(block["by_type"]["accuracy"]) >= {"Average"}
@@ -171,9 +172,15 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert test["llm_input_tokens"]["graph"] == 2 + 2  # k soft tokens + <graph> and </graph>
     assert test["llm_input_tokens"]["full_text"] > 50
     assert 0 <= test["retrieval"]["nodes_kept"] <= 1
+    assert [b["n_questions"] for b in novel] == [16, 16]
+    for block in (test, val, *novel):
+        assert block["grounding"]["enabled"] is False
+        assert block["grounding"]["accuracy_generated"] == block["metrics"]["accuracy"]
     lines = [json.loads(line) for line in (tmp_path / "eval" / "predictions.jsonl").read_text().splitlines()]
-    assert len(lines) == 48 and {"prediction", "answer", "correct", "exact", "hedged", "type"} <= set(lines[0])
-    assert {r["split"] for r in lines} == {"test", "val"} and all(r["mc_choice"] in r["choices"] for r in lines)
+    assert len(lines) == 80 and {"prediction", "answer", "correct", "exact", "hedged", "type"} <= set(lines[0])
+    assert {r["split"] for r in lines} == {"test", "val", "test_novel_objects", "test_novel_verbs"}
+    assert all(r["mc_choice"] in r["choices"] for r in lines)
+    assert all(r["prediction"] == r["generated"] and r["grounded_label"] for r in lines)
     assert json.loads((tmp_path / "plots" / "accuracy_by_type.json").read_text())
     assert test["compression"] == pytest.approx(
         test["llm_input_tokens"]["graph"] / test["llm_input_tokens"]["full_text"]
@@ -182,7 +189,8 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert summary["accuracy"] == test["metrics"]["accuracy"] and summary["compression"] == test["compression"]
     assert summary["mc_acc"] == test["metrics"]["multiple_choice_accuracy"]
     assert summary["exact"] == test["metrics"]["exact_match"]
-    assert {"shuffled", "Interaction", "eval_s", "train_s"} <= set(summary)
+    assert {"shuffled", "Interaction", "eval_s", "train_s", "novel_objects", "novel_verbs"} <= set(summary)
+    assert summary["novel_objects"] == novel[0]["metrics"]["accuracy"]
 
 
 def test_metrics_of_a_record():

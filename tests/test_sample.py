@@ -8,7 +8,16 @@ import pytest
 import yaml
 
 from dygenc.data.graphs import DropCounts, normalize_answer
-from dygenc.data.sample import VERB_FORMS, VERBS, answer_prior_accuracy, write_sample
+from dygenc.data.sample import (
+    NOVEL_OBJECTS,
+    NOVEL_VERB_FORMS,
+    OBJECT_SYNONYMS,
+    OBJECTS,
+    VERB_FORMS,
+    VERBS,
+    answer_prior_accuracy,
+    write_sample,
+)
 from dygenc.data.star import read_star
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -151,3 +160,91 @@ def test_data_dvc_records_exactly_what_the_generator_writes(tmp_path):
     (recorded,) = yaml.safe_load((ROOT / "data.dvc").read_text())["outs"]
     assert recorded["path"] == "data"
     assert (obj.hash_info.value, meta.size, meta.nfiles) == (recorded["md5"], recorded["size"], recorded["nfiles"])
+
+
+NOVEL_SIZES = {"train": 400, "val": 100, "test": 60, "test_novel_objects": 60, "test_novel_verbs": 60}
+HELD_OUT_OBJECTS = {*NOVEL_OBJECTS, *(w for words in OBJECT_SYNONYMS.values() for w in words)}
+HELD_OUT_VERB_FORMS = {form for forms in NOVEL_VERB_FORMS.values() for form in forms}
+
+
+@pytest.fixture(scope="module")
+def novel_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("novel") / "data"
+    write_sample(out, seed=7, split_sizes=NOVEL_SIZES)
+    return out
+
+
+def graph_labels(episodes) -> set[str]:
+    """Node labels and edge labels (parallel edges are merged as "a, b")."""
+    labels = {label for e in episodes for f in e.frames for label in f.graph.nodes}
+    return labels | {
+        part for e in episodes for f in e.frames for _, _, label in f.graph.edges for part in label.split(", ")
+    }
+
+
+def record_texts(record: dict) -> list[str]:
+    return [record["question"], record["answer"], *(c["choice"] for c in record["choices"])]
+
+
+def has_phrase(phrase: str, text: str) -> bool:
+    return re.search(rf"\b{re.escape(phrase)}\b", text, re.IGNORECASE) is not None
+
+
+def test_no_held_out_word_appears_in_train_or_val(novel_dir):
+    held_out = HELD_OUT_OBJECTS | set(NOVEL_VERB_FORMS) | HELD_OUT_VERB_FORMS
+    assert not held_out & {*OBJECTS, *VERBS}
+    for split in ("train", "val", "test"):
+        labels = graph_labels(read_star(novel_dir, split, DropCounts()))
+        assert labels and not labels & held_out, split
+        text = "\n".join(t for r in json.loads((novel_dir / f"STAR_{split}.json").read_text()) for t in record_texts(r))
+        assert not [w for w in held_out if has_phrase(w, text)], split
+    # and the novel splits do use them, in their graphs and their questions
+    for split, words, vocabulary in (
+        ("test_novel_objects", HELD_OUT_OBJECTS, set(OBJECTS) - {"person"}),
+        ("test_novel_verbs", set(NOVEL_VERB_FORMS), set(VERBS)),
+    ):
+        episodes = list(read_star(novel_dir, split, DropCounts()))
+        assert len({q.question_id for e in episodes for q in e.questions}) == NOVEL_SIZES[split]
+        labels = graph_labels(episodes)
+        assert len(labels & words) >= 15 and not labels & vocabulary, split
+
+
+def test_renaming_is_consistent_within_an_episode(novel_dir):
+    """Every object (verb) label of an episode's graphs is a held-out word, and each question's
+    answer and choices name the episode's own words: an answer names a node (a verb edge) of the
+    episode's graphs, and two episodes rename differently."""
+    renamings = set()
+    for split in ("test_novel_objects", "test_novel_verbs"):
+        records = json.loads((novel_dir / f"STAR_{split}.json").read_text())
+        by_video = {e.episode_id: e for e in read_star(novel_dir, split, DropCounts())}
+        checked = 0
+        for r in records:
+            episode = by_video[r["video_id"]]
+            labels = graph_labels([episode])
+            nodes = {label for f in episode.frames for label in f.graph.nodes} - {"person"}
+            verbs = labels & set(NOVEL_VERB_FORMS)
+            if split == "test_novel_objects":
+                assert nodes <= HELD_OUT_OBJECTS, nodes - HELD_OUT_OBJECTS
+                for text in record_texts(r):
+                    assert not [o for o in OBJECTS[1:] if has_phrase(o, text)], text
+                if r["question_id"].startswith(("Interaction_T1", "Sequence_T1", "Sequence_T2", "Prediction_T2")):
+                    assert r["answer"][len("The ") : -1] in nodes, (r["answer"], nodes)
+                    checked += 1
+                renamings.add(tuple(sorted(nodes)))
+            else:
+                assert verbs and not labels & set(VERBS)
+                for text in record_texts(r):
+                    assert not [f for v in VERBS for f in VERB_FORMS[v][:3] if has_phrase(f, text)], text
+                if r["question_id"].startswith(("Interaction_T2", "Sequence_T3", "Sequence_T4")):
+                    # the answer's verb form is the form of a verb edge of the episode
+                    forms = {form for v in verbs for form in NOVEL_VERB_FORMS[v]}
+                    assert any(r["answer"].lower().startswith(f + " ") for f in forms), (r["answer"], verbs)
+                    checked += 1
+        assert checked >= 10, split
+    assert len(renamings) > 5
+
+
+def test_novel_splits_leave_the_other_splits_unchanged(novel_dir, tmp_path):
+    write_sample(tmp_path, seed=7, split_sizes={k: NOVEL_SIZES[k] for k in ("train", "val", "test")})
+    for split in ("train", "val", "test"):
+        assert (tmp_path / f"STAR_{split}.json").read_bytes() == (novel_dir / f"STAR_{split}.json").read_bytes()

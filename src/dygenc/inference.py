@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from dygenc.data.batch import Collator
 from dygenc.data.embeddings import Embedder, LabelTable, laplacian_pe
@@ -14,8 +15,9 @@ from dygenc.data.graphs import DropCounts, Question, assemble_episode
 from dygenc.data.prompts import PromptBuilder
 from dygenc.data.shards import expand_questions
 from dygenc.errors import DataError
+from dygenc.grounding import Grounder, episode_labels
 from dygenc.model.checkpoint import load_model
-from dygenc.params import Params, RetrievalParams
+from dygenc.params import GroundingParams, Params, RetrievalParams
 from dygenc.precision import inference_autocast
 from dygenc.retrieval import retrieve
 
@@ -26,6 +28,7 @@ class AnswerSettings:
     model, so that serving answers as the evaluation did)."""
 
     retrieval: RetrievalParams
+    grounding: GroundingParams
     max_new_tokens: int
     max_graphs: int
     attn_implementation: str
@@ -34,15 +37,26 @@ class AnswerSettings:
     @classmethod
     def from_params(cls, params: Params) -> AnswerSettings:
         r = params.runtime
-        return cls(params.retrieval, params.evaluate.max_new_tokens, r.max_graphs, r.attn_implementation, r.precision)
+        return cls(
+            params.retrieval,
+            params.grounding,
+            params.evaluate.max_new_tokens,
+            r.max_graphs,
+            r.attn_implementation,
+            r.precision,
+        )
 
 
 class Answerer:
     """Loads a saved model once; :meth:`answer` takes episode objects (the episode JSONL format).
 
     Labels and questions are embedded with the model's own text encoder through the embedding cache,
-    so strings never seen in training work as well as known ones.
+    so strings never seen in training work as well as known ones. Answers are grounded in the
+    episode's node labels as ``grounding`` says; ``explain`` adds, to each answer, the node it names
+    and the frames the Q-Former attended most.
     """
+
+    ATTENDED_FRAMES = 3  # frames listed by an explanation
 
     def __init__(self, model_dir: str | Path, settings: AnswerSettings) -> None:
         self.model, tokenizer, self.config = load_model(model_dir, settings.attn_implementation)
@@ -51,11 +65,21 @@ class Answerer:
         self.lap_pe_k = int(self.config["lap_pe_k"])
         self.embedder = Embedder(self.config["text_encoder"], self.config["text_encoder_dtype"])
         self.autocast = inference_autocast(self.model, settings.precision)
+        self.grounder = Grounder(self.embedder, settings.grounding)
 
     def answer(
-        self, episode: object, questions: list[str] | None = None, where: str = "episode", retrieval: bool | None = None
+        self,
+        episode: object,
+        questions: list[str] | None = None,
+        where: str = "episode",
+        retrieval: bool | None = None,
+        explain: bool = False,
     ) -> list[dict]:
-        """Answers ``questions`` (or the episode's own ``qa``) about one episode object."""
+        """Answers ``questions`` (or the episode's own ``qa``) about one episode object. With
+        ``explain`` each answer carries ``explanation``: ``node`` (the episode label the answer names,
+        its cosine, the frames it appears in and its node id in each; null without labels) and
+        ``attended_frames`` (frame ids and Q-Former attention weights, highest first; empty without
+        a Q-Former)."""
         episode_id, frames, asked = parse_episode(episode, where)
         if questions:
             asked = [Question(question_id=f"{episode_id}/cli{i}", question=q) for i, q in enumerate(questions)]
@@ -83,7 +107,37 @@ class Answerer:
         batch = Collator(table, self.model.config, cap, self.prompts, ("prompt",))(samples)
         with self.autocast():
             ids = self.model.generate(batch, self.settings.max_new_tokens, self.prompts.stop_ids, self.prompts.pad_id)
-        return [
-            {"episode_id": episode_id, "question": s.question.question, "answer": a}
-            for s, a in zip(samples, self.prompts.decode(ids))
-        ]
+        generated = self.prompts.decode(ids)
+        matches = self.grounder.match(generated, [episode_labels(s.frames) for s in samples])
+        out = []
+        for s, answer, match in zip(samples, generated, matches):
+            record = {"episode_id": episode_id, "question": s.question.question, "answer": answer}
+            if self.settings.grounding.enabled:
+                record["answer"] = self.grounder.ground(answer, match)
+                record["generated"] = answer
+            out.append(record)
+        if explain:
+            attended = self.attended_frames(batch, samples)
+            for record, s, match, frames in zip(out, samples, matches, attended):
+                record["explanation"] = {
+                    "node": match.located(s.frames) if match else None,
+                    "attended_frames": frames,
+                }
+        return out
+
+    @torch.no_grad()
+    def attended_frames(self, batch, samples) -> list[list[dict]]:
+        """Per question the frames the Q-Former's cross-attention weighs most (mean over layers,
+        heads and queries): ``{"frame_id", "weight"}``, highest first."""
+        graph_path = self.model.graph_path
+        if graph_path is None or graph_path.sequence_encoder is None:
+            return [[] for _ in samples]
+        with self.autocast():
+            attention = graph_path(batch.graphs, batch.question_emb, return_attention=True).attention
+        weights = torch.stack([a.float() for a in attention]).mean(dim=(0, 2, 3)).cpu()  # [B, m]
+        out = []
+        for row, s in zip(weights, samples):
+            row = row[: len(s.frames)]
+            top = torch.argsort(row, descending=True)[: self.ATTENDED_FRAMES].tolist()
+            out.append([{"frame_id": s.frames[i].frame_id, "weight": round(float(row[i]), 4)} for i in top])
+        return out

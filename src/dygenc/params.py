@@ -35,6 +35,7 @@ class SampleParams:
     train_questions: int
     val_questions: int
     test_questions: int
+    novel_questions: int  # each open-vocabulary test split (held-out objects / verbs); 0: none
     questions_per_type: int  # at most this many questions of each type per episode
 
 
@@ -128,6 +129,14 @@ class RetrievalParams:
 
 
 @dataclass
+class GroundingParams:
+    """Generated answers mapped to the nearest node label of their episode (text encoder cosine)."""
+
+    enabled: bool  # false: the answer as generated (the paper)
+    min_similarity: float  # a label at least this similar replaces an answer that names no label of the episode
+
+
+@dataclass
 class EvaluateParams:
     splits: list[str]  # the first is reported (test); the others beside it (val, which chose the model)
     limit_questions: int | None  # evaluate on the first N questions only (costly variants)
@@ -218,6 +227,7 @@ class Params:
     train: TrainParams
     runtime: RuntimeParams
     retrieval: RetrievalParams
+    grounding: GroundingParams
     evaluate: EvaluateParams
     mlflow: MLflowParams
     registry: RegistryParams

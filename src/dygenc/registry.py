@@ -50,8 +50,9 @@ def _records(model_input: Any) -> list[dict]:
     raise DataError(f"expected episode records, got {type(model_input).__name__}")
 
 
-def answer_records(answerer, model_input: Any, retrieval: bool | None = None) -> list[dict]:
-    """Answers every record; bad records raise :class:`DataError` naming the record and the problem."""
+def answer_records(answerer, model_input: Any, retrieval: bool | None = None, explain: bool = False) -> list[dict]:
+    """Answers every record; bad records raise :class:`DataError` naming the record and the problem.
+    A record's own ``explain`` (true / false) overrides the call's."""
     out = []
     for i, record in enumerate(_records(model_input)):
         if not isinstance(record, dict):
@@ -67,7 +68,14 @@ def answer_records(answerer, model_input: Any, retrieval: bool | None = None) ->
         question = record.get("question")
         if question is not None and not isinstance(question, str):
             raise DataError(f"record {i}: field 'question' must be a string, got {json.dumps(question, default=repr)}")
-        out += answerer.answer(episode, [question] if question else None, where=f"record {i}", retrieval=retrieval)
+        explained = record.get("explain", explain)
+        if not isinstance(explained, bool):
+            raise DataError(
+                f"record {i}: field 'explain' must be true or false, got {json.dumps(explained, default=repr)}"
+            )
+        out += answerer.answer(
+            episode, [question] if question else None, where=f"record {i}", retrieval=retrieval, explain=explained
+        )
     return out
 
 
@@ -76,15 +84,18 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
 
     def load_context(self, context) -> None:
         from dygenc.inference import Answerer, AnswerSettings
-        from dygenc.params import RetrievalParams
+        from dygenc.params import GroundingParams, RetrievalParams
 
         settings = load_json(context.artifacts["answering"])
         settings["retrieval"] = RetrievalParams(**settings["retrieval"])
+        # a model registered before grounding existed answers as it was evaluated: ungrounded
+        settings["grounding"] = GroundingParams(**settings.get("grounding", {"enabled": False, "min_similarity": 1.0}))
         self.answerer = Answerer(context.artifacts["model"], AnswerSettings(**settings))
 
     def predict(self, context, model_input: Any, params: dict | None = None) -> list[dict]:
         try:
-            return answer_records(self.answerer, model_input, (params or {}).get("retrieval"))
+            params = params or {}
+            return answer_records(self.answerer, model_input, params.get("retrieval"), bool(params.get("explain")))
         except DataError as err:  # the scoring server turns this into a 400 response and keeps serving
             raise MlflowException(str(err), INVALID_PARAMETER_VALUE) from None
 
@@ -97,7 +108,9 @@ def log_pyfunc(model_dir: str | Path, run_id: str, params: Params) -> str:
     mlflow.set_tracking_uri(tracking_uri(params.mlflow))
     # Episodes are nested and vary in shape: no input schema, only the call's parameters.
     signature = ModelSignature(
-        inputs=None, outputs=None, params=ParamSchema([ParamSpec("retrieval", "boolean", False)])
+        inputs=None,
+        outputs=None,
+        params=ParamSchema([ParamSpec("retrieval", "boolean", False), ParamSpec("explain", "boolean", False)]),
     )
     with tempfile.TemporaryDirectory() as tmp, mlflow.start_run(run_id=run_id):
         answering = Path(tmp) / "answering.json"
@@ -120,25 +133,27 @@ def load_registered(uri: str, params: Params) -> Predictor:
         from dygenc.inference import Answerer, AnswerSettings
 
         answerer = Answerer(uri, AnswerSettings.from_params(params))
-        return Predictor(lambda data, retrieval: answer_records(answerer, data, retrieval))
+        return Predictor(lambda data, retrieval, explain: answer_records(answerer, data, retrieval, explain))
     mlflow.set_tracking_uri(tracking_uri(params.mlflow))
     try:
         model = mlflow.pyfunc.load_model(uri)
     except MlflowException as err:
         raise DataError(f"cannot load model {uri!r} from {tracking_uri(params.mlflow)}: {err.message}") from None
-    return Predictor(lambda data, retrieval: model.predict(data, params={"retrieval": bool(retrieval)}))
+    return Predictor(
+        lambda data, retrieval, explain: model.predict(data, params={"retrieval": bool(retrieval), "explain": explain})
+    )
 
 
 class Predictor:
-    """One ``predict(records, retrieval)`` for a model folder and an MLflow model alike; errors come
-    back as :class:`DataError`."""
+    """One ``predict(records, retrieval, explain)`` for a model folder and an MLflow model alike;
+    errors come back as :class:`DataError`."""
 
     def __init__(self, predict):
         self._predict = predict
 
-    def predict(self, data, retrieval: bool | None = None) -> list[dict]:
+    def predict(self, data, retrieval: bool | None = None, explain: bool = False) -> list[dict]:
         try:
-            return self._predict(data, retrieval)
+            return self._predict(data, retrieval, explain)
         except MlflowException as err:
             raise DataError(err.message) from None
 

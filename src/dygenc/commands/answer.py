@@ -20,6 +20,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--retrieval", action=argparse.BooleanOptionalAction, default=None, help="PCST subgraph retrieval"
     )
+    parser.add_argument(
+        "--explain",
+        action="store_true",
+        help="with each answer, the episode node it names (label, frames, node ids) and the frames attended most",
+    )
     parser.add_argument("--format", choices=("text", "jsonl"), default="text")
 
 
@@ -32,7 +37,7 @@ def main(args: argparse.Namespace, params: Params) -> None:
     for obj, where in iter_episode_lines(args.episode):
         record = {"episode": obj, **({"question": args.question} if args.question else {})}
         try:
-            answers = model.predict([record], retrieval=args.retrieval)
+            answers = model.predict([record], retrieval=args.retrieval, explain=args.explain)
         except DataError as err:
             raise DataError(f"{where}: {err}") from None
         for answer in answers:
@@ -40,3 +45,18 @@ def main(args: argparse.Namespace, params: Params) -> None:
                 print(json.dumps(answer))
             else:
                 print(f"[{answer['episode_id']}] {answer['question']}\n  -> {answer['answer']}")
+                if args.explain:
+                    print(f"     {explanation_line(answer['explanation'])}")
+
+
+def explanation_line(explanation: dict) -> str:
+    """One line: the node the answer names (label, cosine, node id per frame) and the frames attended."""
+    node = explanation["node"]
+    named = (
+        f"node {node['label']!r} (cosine {node['similarity']:.2f}) in frames "
+        + ", ".join(f"{frame}#{i}" for frame, i in node["node_ids"].items())
+        if node
+        else "no node"
+    )
+    attended = ", ".join(f"{f['frame_id']} ({f['weight']:.2f})" for f in explanation["attended_frames"])
+    return f"{named}; attended frames: {attended or 'none'}"

@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--format",
         choices=("star", "agqa"),
         default="star",
-        help="star: STAR_{train,val,test}.json (the embedded sample); agqa: AGQA 2.0's layout (train, test), any size",
+        help="star: STAR_{train,val,test,test_novel_objects,test_novel_verbs}.json (the embedded sample); agqa: AGQA 2.0's layout (train, test), any size",
     )
     parser.add_argument("--train-questions", type=int, help="default: sample.train_questions")
     parser.add_argument("--val-questions", type=int, help="STAR format only (default: sample.val_questions)")
@@ -27,7 +27,10 @@ def split_sizes(cfg: SampleParams, fmt: str) -> dict[str, int]:
     carved out of train by ``prepare``)."""
     if fmt == "agqa":
         return {"train": cfg.train_questions, "test": cfg.test_questions}
-    return {"train": cfg.train_questions, "val": cfg.val_questions, "test": cfg.test_questions}
+    from dygenc.data.sample import NOVEL_SPLITS
+
+    sizes = {"train": cfg.train_questions, "val": cfg.val_questions, "test": cfg.test_questions}
+    return sizes | {split: cfg.novel_questions for split in NOVEL_SPLITS if cfg.novel_questions}
 
 
 def main(args: argparse.Namespace, params: Params) -> None:

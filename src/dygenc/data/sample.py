@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -202,6 +203,121 @@ SUPPORT = ("on", "beneath", "on_the_side_of", "above")
 MIN_CANDIDATES = 4  # a question is asked only when its text admits at least this many answers
 QUESTION_TYPES = ("Interaction", "Sequence", "Prediction", "Feasibility")
 
+# Held-out words for the open-vocabulary test splits: never used by the training vocabulary above.
+# Synonyms of the sample's objects and verbs (as in STAR's rename perturbation sets) and unrelated
+# household / workshop / office words; every episode of a novel split renames all objects (or all
+# verbs) to distinct ones, synonyms first where one is free.
+OBJECT_SYNONYMS = {
+    "broom": ("sweeper",),
+    "picture": ("painting", "photograph"),
+    "closet/cabinet": ("cupboard", "wardrobe"),
+    "blanket": ("quilt", "duvet"),
+    "window": ("casement",),
+    "table": ("desk",),
+    "paper/notebook": ("notepad", "jotter"),
+    "refrigerator": ("fridge",),
+    "pillow": ("cushion",),
+    "cup/glass/bottle": ("mug", "tumbler"),
+    "shelf": ("ledge",),
+    "shoe": ("sneaker", "boot"),
+    "medicine": ("pills",),
+    "phone/camera": ("smartphone",),
+    "box": ("carton", "crate"),
+    "sandwich": ("baguette",),
+    "book": ("paperback",),
+    "bed": ("mattress", "cot"),
+    "clothes": ("garments",),
+    "mirror": ("looking glass",),
+    "sofa/couch": ("settee",),
+    "floor": ("carpet",),
+    "bag": ("sack", "satchel"),
+    "dish": ("plate", "bowl"),
+    "laptop": ("computer",),
+    "door": ("gate",),
+    "towel": ("washcloth",),
+    "food": ("snack",),
+    "chair": ("stool",),
+    "doorknob": ("handle",),
+    "doorway": ("archway",),
+    "groceries": ("provisions",),
+    "hands": ("fingers",),
+    "light": ("lamp",),
+    "vacuum": ("hoover",),
+    "television": ("tv",),
+}
+NOVEL_OBJECTS = (
+    "kettle", "marker", "screwdriver", "whiteboard", "stapler", "wrench", "hammer", "drill", "toolbox",
+    "workbench", "ladder", "toaster", "blender", "stove", "oven", "sink", "faucet", "printer", "monitor",
+    "keyboard", "scissors", "paintbrush", "bucket", "sponge", "teapot", "drawer", "bookcase", "rug",
+    "curtain", "trash can", "heater", "radio", "clock", "vase", "backpack", "suitcase", "umbrella",
+    "helmet", "pliers", "mop", "dustpan", "envelope", "folder", "calculator", "projector", "headphones",
+    "charger", "remote control", "thermos", "colander",
+)  # fmt: skip
+# novel verb -> (base, past, participle); the synonyms of the sample's verbs first
+VERB_SYNONYMS = {
+    "close": ("seal",),
+    "drink": ("sip",),
+    "eat": ("munch",),
+    "grasp": ("clutch",),
+    "hold": ("grip",),
+    "lie": ("recline",),
+    "open": ("unseal",),
+    "put": ("set down",),
+    "sit": ("perch",),
+    "stand": ("step",),
+    "take": ("grab", "fetch"),
+    "throw": ("toss", "hurl"),
+    "tidy": ("arrange",),
+    "turn": ("switch on",),
+    "walk": ("pass",),
+    "wash": ("rinse", "scrub"),
+    "watch": ("observe",),
+}
+NOVEL_VERB_FORMS = {
+    "seal": ("seal", "sealed", "sealed"),
+    "set down": ("set down", "set down", "set down"),
+    "shut": ("shut", "shut", "shut"),
+    "cut": ("cut", "cut", "cut"),
+    "sip": ("sip from", "sipped from", "sipped from"),
+    "munch": ("munch", "munched", "munched"),
+    "clutch": ("clutch", "clutched", "clutched"),
+    "grip": ("grip", "gripped", "gripped"),
+    "recline": ("recline on", "reclined on", "reclined on"),
+    "unseal": ("unseal", "unsealed", "unsealed"),
+    "place": ("place", "placed", "placed"),
+    "perch": ("perch on", "perched on", "perched on"),
+    "step": ("step on", "stepped on", "stepped on"),
+    "grab": ("grab", "grabbed", "grabbed"),
+    "fetch": ("fetch", "fetched", "fetched"),
+    "toss": ("toss", "tossed", "tossed"),
+    "hurl": ("hurl", "hurled", "hurled"),
+    "arrange": ("arrange", "arranged", "arranged"),
+    "switch on": ("switch on", "switched on", "switched on"),
+    "pass": ("pass through", "passed through", "passed through"),
+    "rinse": ("rinse", "rinsed", "rinsed"),
+    "scrub": ("scrub", "scrubbed", "scrubbed"),
+    "observe": ("observe", "observed", "observed"),
+    "polish": ("polish", "polished", "polished"),
+    "inspect": ("inspect", "inspected", "inspected"),
+    "weigh": ("weigh", "weighed", "weighed"),
+    "measure": ("measure", "measured", "measured"),
+    "fold": ("fold", "folded", "folded"),
+    "shake": ("shake", "shook", "shaken"),
+    "bite": ("bite", "bit", "bitten"),
+    "hide": ("hide", "hid", "hidden"),
+    "blow": ("blow", "blew", "blown"),
+    "steal": ("steal", "stole", "stolen"),
+    "ride": ("ride", "rode", "ridden"),
+    "sniff": ("sniff", "sniffed", "sniffed"),
+    "kick": ("kick", "kicked", "kicked"),
+    "paint": ("paint", "painted", "painted"),
+    "sketch": ("sketch", "sketched", "sketched"),
+    "carve": ("carve", "carved", "carved"),
+    "lift": ("lift", "lifted", "lifted"),
+}
+# raw split -> what its episodes rename (the other splits rename nothing)
+NOVEL_SPLITS = {"test_novel_objects": "objects", "test_novel_verbs": "verbs"}
+
 
 @dataclass(frozen=True)
 class Action:
@@ -300,52 +416,147 @@ def simulate(scene: Scene, rng: random.Random, spatial: Sequence[str] = SPATIAL)
     return states
 
 
+@dataclass(frozen=True)
+class Renaming:
+    """One episode's consistent renaming to held-out words: every sample object (but the person) or
+    every sample verb gets a distinct novel word, in the graphs and in every question string."""
+
+    objects: dict[str, str]
+    verbs: dict[str, str]
+
+    def object(self, name: str) -> str:
+        return self.objects.get(name, name)
+
+    def action(self, action: Action) -> tuple[str, str, str]:
+        """(verb label, object label, action-class phrase) of a renamed action."""
+        obj = self.object(action.obj)
+        if action.verb in self.verbs:
+            verb = self.verbs[action.verb]
+            return verb, obj, f"{NOVEL_VERB_FORMS[verb][0]} a {obj}"
+        return action.verb, obj, action.forms[3].format(obj)
+
+    def text(self, text: str) -> str:
+        """``text`` with every object name / verb form replaced (a capital initial stays capital)."""
+        words = dict(self.objects)
+        for verb, novel in self.verbs.items():
+            words.update(zip(VERB_FORMS[verb][:3], NOVEL_VERB_FORMS[novel]))
+        if not words:
+            return text
+        pattern = re.compile(
+            r"\b(" + "|".join(re.escape(w) for w in sorted(words, key=len, reverse=True)) + r")\b", re.IGNORECASE
+        )
+
+        def swap(match: re.Match) -> str:
+            new = words[match.group(0).lower()]
+            return new[0].upper() + new[1:] if match.group(0)[0].isupper() else new
+
+        return pattern.sub(swap, text)
+
+
+def _form_pattern(forms: Sequence[str]) -> tuple[bool, bool]:
+    """Which verb forms coincide: a verb renames only to one whose forms coincide alike, so that each
+    form of the text has one replacement."""
+    return forms[0] == forms[1], forms[1] == forms[2]
+
+
+def draw_renaming(kind: str, rng: random.Random) -> Renaming:
+    """A random renaming of all objects (``kind="objects"``) or all verbs (``"verbs"``): a free
+    synonym half of the time, else an unrelated held-out word."""
+
+    def draw(names, synonyms, pool, fits) -> dict[str, str]:
+        taken: set[str] = set()
+        out = {}
+        for name in names:
+            free = [w for w in synonyms.get(name, ()) if w not in taken and fits(name, w)]
+            others = [w for w in pool if w not in taken and fits(name, w)]
+            word = rng.choice(free) if free and (rng.random() < 0.5 or not others) else rng.choice(others)
+            taken.add(word)
+            out[name] = word
+        return out
+
+    if kind == "objects":
+        return Renaming(draw(OBJECTS[1:], OBJECT_SYNONYMS, NOVEL_OBJECTS, lambda a, b: True), {})
+    if kind == "verbs":
+        fits = lambda verb, novel: _form_pattern(VERB_FORMS[verb]) == _form_pattern(NOVEL_VERB_FORMS[novel])  # noqa: E731
+        return Renaming({}, draw(VERBS, VERB_SYNONYMS, tuple(NOVEL_VERB_FORMS), fits))
+    raise ValueError(f"unknown renaming {kind!r}; choose objects or verbs")
+
+
+NO_RENAMING = Renaming({}, {})
+
+
 class StarWriter:
-    """Turns frame states into STAR situation records with the sample's class ids."""
+    """Turns frame states into STAR situation records with the sample's class ids (held-out words of
+    the novel splits get further ids as they are first used)."""
 
     def __init__(self) -> None:
         self.object_id = {o: f"o{i:03d}" for i, o in enumerate(OBJECTS)}
         self.relation_id = {r: f"r{i:03d}" for i, r in enumerate(RELATIONSHIPS)}
         self.verb_id = {v: f"v{i:03d}" for i, v in enumerate(VERBS)}
-        self.action_id = {a: f"a{i:03d}" for i, a in enumerate(ACTIONS)}
+        self.action_id: dict[tuple[str, str], str] = {}  # (verb label, object label) -> action id
+        self.action_phrase: dict[str, str] = {}
+        for a in ACTIONS:
+            self._action(*NO_RENAMING.action(a))
+
+    @staticmethod
+    def _id(table: dict[str, str], prefix: str, name: str) -> str:
+        return table.setdefault(name, f"{prefix}{len(table):03d}")
+
+    def _action(self, verb: str, obj: str, phrase: str) -> str:
+        self._id(self.verb_id, "v", verb)
+        self._id(self.object_id, "o", obj)
+        if (verb, obj) not in self.action_id:
+            self.action_id[verb, obj] = f"a{len(self.action_id):03d}"
+            self.action_phrase[self.action_id[verb, obj]] = phrase
+        return self.action_id[verb, obj]
 
     def mapping_files(self) -> dict[str, str]:
         return {
             "object_classes.txt": "".join(f"{i} {o}\n" for o, i in self.object_id.items()),
             "relationship_classes.txt": "".join(f"{i} {r}\n" for r, i in self.relation_id.items()),
             "verb_classes.txt": "".join(f"{i} {v}\n" for v, i in self.verb_id.items()),
-            "action_classes.txt": "".join(f"{i} {a.forms[3].format(a.obj)}\n" for a, i in self.action_id.items()),
+            "action_classes.txt": "".join(f"{i} {self.action_phrase[i]}\n" for i in self.action_id.values()),
             "action_mapping.txt": "".join(
-                f"{i} {self.verb_id[a.verb]} {self.object_id[a.obj]}\n" for a, i in self.action_id.items()
+                f"{i} {self.verb_id[v]} {self.object_id[o]}\n" for (v, o), i in self.action_id.items()
             ),
         }
 
-    def situation(self, scene: Scene, state: FrameState, support: dict[str, str], rng: random.Random) -> dict:
-        person = self.object_id["person"]
+    def situation(
+        self,
+        scene: Scene,
+        state: FrameState,
+        support: dict[str, str],
+        rng: random.Random,
+        rename: Renaming = NO_RENAMING,
+    ) -> dict:
+        def oid(obj: str) -> str:
+            return self._id(self.object_id, "o", rename.object(obj))
+
+        person = oid("person")
         pairs, labels, visible = [], [], []
         here = scene.stations[state.station] if state.station is not None else []
         for obj in scene.objects:
             if obj in here or rng.random() < 0.25:
                 visible.append(obj)
         if state.station is None:
-            pairs.append([person, self.object_id["floor"]])
+            pairs.append([person, oid("floor")])
             labels.append(self.relation_id["standing_on"])
             visible.append("floor")
         for obj in here:
-            pairs.append([person, self.object_id[obj]])
+            pairs.append([person, oid(obj)])
             labels.append(self.relation_id[state.spatial[obj]])
         if state.action is not None:
-            pairs.append([person, self.object_id[state.action.obj]])
+            pairs.append([person, oid(state.action.obj)])
             labels.append(self.relation_id[CONTACT[state.action.verb]])
         for item, (relation, base) in support.items():
             if item in visible and base in visible:
-                pairs.append([self.object_id[item], self.object_id[base]])
+                pairs.append([oid(item), oid(base)])
                 labels.append(self.relation_id[relation])
         visible = list(dict.fromkeys(visible))
         return {
             "rel_pairs": pairs,
             "rel_labels": labels,
-            "actions": [self.action_id[state.action]] if state.action is not None else [],
+            "actions": [self._action(*rename.action(state.action))] if state.action is not None else [],
             "bbox": [
                 [
                     round(rng.uniform(0, 400), 1),
@@ -355,7 +566,7 @@ class StarWriter:
                 ]
                 for _ in visible
             ],
-            "bbox_labels": [self.object_id[o] for o in visible],
+            "bbox_labels": [oid(o) for o in visible],
         }
 
 
@@ -517,11 +728,18 @@ def new_video_id(rng: random.Random, taken: set[str]) -> str:
 
 
 def generate_split(
-    n_questions: int, rng: random.Random, writer: StarWriter, taken: set[str], numbers: Counter, max_per_type: int
+    n_questions: int,
+    rng: random.Random,
+    writer: StarWriter,
+    taken: set[str],
+    numbers: Counter,
+    max_per_type: int,
+    renames: str | None = None,
 ) -> list[dict]:
     """STAR question records until each type holds a quarter of ``n_questions``. ``taken`` (video
     ids) and ``numbers`` (question numbers per type) are shared by the splits, so that no video and no
-    question id appears in two of them."""
+    question id appears in two of them. ``renames`` (objects | verbs): each episode renames all of
+    them to held-out words (:func:`draw_renaming`), in its graphs, questions, answers and choices."""
     quota = {t: n_questions // 4 + (1 if i < n_questions % 4 else 0) for i, t in enumerate(QUESTION_TYPES)}
     records: list[dict] = []
     while any(quota.values()):
@@ -530,6 +748,7 @@ def generate_split(
         questions = make_questions(scene, states, rng)
         if not any(quota[t] and questions.get(t) for t in QUESTION_TYPES):
             continue
+        rename = draw_renaming(renames, rng) if renames else NO_RENAMING
         support = {}
         for station in scene.stations:
             base = station[0]
@@ -540,7 +759,7 @@ def generate_split(
         pace = rng.lognormvariate(0.0, 0.6)  # how many frames a state lasts, per episode
         for state in states:
             hold = 1 + int(rng.expovariate(1.0) * pace)
-            situation = writer.situation(scene, state, support, rng)
+            situation = writer.situation(scene, state, support, rng, rename)
             for _ in range(hold):
                 situations.append((f"{frame:06d}", situation))
                 frame += rng.randint(3, 12)
@@ -557,9 +776,9 @@ def generate_split(
                 records.append(
                     {
                         "question_id": f"{qtype}_{template}_{numbers[qtype]}",
-                        "question": question,
-                        "answer": answer,
-                        "choices": [{"choice_id": i, "choice": c} for i, c in enumerate(choices)],
+                        "question": rename.text(question),
+                        "answer": rename.text(answer),
+                        "choices": [{"choice_id": i, "choice": rename.text(c)} for i, c in enumerate(choices)],
                         "video_id": video_id,
                         "start": round(start, 2),
                         "end": round(end, 2),
@@ -572,20 +791,22 @@ def generate_split(
 def write_sample(out: str | Path, seed: int, split_sizes: dict[str, int], per_type: int = 2) -> dict[str, int]:
     """Writes ``STAR_{split}.json`` and ``mapping_annotations/`` into ``out`` (replaced atomically);
     each episode gets at most ``per_type`` questions of each type. Every split draws from its own
-    random stream (seeded by ``seed`` and its name), so adding a split changes none of the others."""
+    random stream (seeded by ``seed`` and its name), so adding a split changes none of the others.
+    The splits named in ``NOVEL_SPLITS`` rename their objects or verbs to held-out words."""
     writer = StarWriter()
     taken: set[str] = set()
     numbers: Counter = Counter()
     sizes = {}
     with atomic_dir(out) as tmp:
-        mapping = tmp / "mapping_annotations"
+        for split, n in split_sizes.items():
+            rng = random.Random(f"{seed}/{split}")
+            records = generate_split(n, rng, writer, taken, numbers, per_type, NOVEL_SPLITS.get(split))
+            (tmp / f"STAR_{split}.json").write_text(json.dumps(records), encoding="utf-8")
+            sizes[split] = len(records)
+        mapping = tmp / "mapping_annotations"  # after the splits: the held-out words have their ids
         mapping.mkdir()
         for name, text in writer.mapping_files().items():
             (mapping / name).write_text(text, encoding="utf-8")
-        for split, n in split_sizes.items():
-            records = generate_split(n, random.Random(f"{seed}/{split}"), writer, taken, numbers, per_type)
-            (tmp / f"STAR_{split}.json").write_text(json.dumps(records), encoding="utf-8")
-            sizes[split] = len(records)
     return sizes
 
 

@@ -24,10 +24,11 @@ import torch.nn.functional as F
 
 from dygenc.data.batch import Batch, Collator
 from dygenc.data.datamodule import batches
-from dygenc.data.embeddings import LabelTable
+from dygenc.data.embeddings import Embedder, LabelTable
 from dygenc.data.prompts import PromptBuilder
-from dygenc.data.shards import QuestionSample, QuestionStream
+from dygenc.data.shards import QuestionSample, QuestionStream, split_dirs
 from dygenc.evaluation.metrics import METRICS, mark, metric_means, tables, text_metrics
+from dygenc.grounding import Grounder, episode_labels
 from dygenc.io import atomic_dir, atomic_file, write_json
 from dygenc.model.checkpoint import load_model
 from dygenc.model.dygenc import DyGEnc
@@ -79,9 +80,11 @@ def predict(
     samples: list[QuestionSample],
     cfg: EvaluateParams,
     autocast,
+    grounder: Grounder,
 ) -> list[dict]:
     """One record per question: its ids, type, categories, answer, token counts, the greedy
-    prediction and its length in tokens, and the best-scoring choice."""
+    prediction (``generated`` before grounding) and its length in tokens, the episode label it names
+    (``grounded_label``, its cosine ``grounding_similarity``), and the best-scoring choice."""
     records = []
     for batch in batches(samples, collate, cfg.batch_size):
         with autocast():
@@ -92,7 +95,26 @@ def predict(
         for record, prediction, n, choice in zip(batch.records, prompts.decode(ids), lengths, best):
             mc = record["choices"][choice] if choice is not None else None
             records.append({**record, "prediction": prediction, "answer_tokens": n, "mc_choice": mc})
+    matches = grounder.match([r["prediction"] for r in records], [episode_labels(s.frames) for s in samples])
+    for record, match in zip(records, matches):
+        record["generated"] = record["prediction"]
+        record["grounded"] = grounder.ground(record["generated"], match)
+        if grounder.params.enabled:
+            record["prediction"] = record["grounded"]
+        record["grounded_label"] = match.label if match else None
+        record["grounding_similarity"] = match.similarity if match else None
     return mark(records)
+
+
+def grounding_report(records: list[dict]) -> dict:
+    """Accuracy and exact match of the answers as generated and as grounded (at
+    ``grounding.min_similarity``, whether or not grounding is on), and the share grounding changed."""
+    out: dict = {"changed": sum(r["grounded"] != r["generated"] for r in records) / max(1, len(records))}
+    for name in ("generated", "grounded"):
+        means = metric_means(mark([{**r, "prediction": r[name]} for r in records]))
+        out[f"accuracy_{name}"] = means["accuracy"]
+        out[f"exact_match_{name}"] = means["exact_match"]
+    return out
 
 
 def shuffled_graphs(samples: list[QuestionSample], seed: int) -> list[QuestionSample]:
@@ -145,16 +167,24 @@ def run(
     table = LabelTable.load(embeddings)
     prompts = PromptBuilder(tokenizer, model.config.system_prompt)
     collate = Collator(table, model.config, runtime.max_graphs, prompts, ("prompt", "choices"), count_text_tokens=True)
+    grounder = Grounder(Embedder(config["text_encoder"], config["text_encoder_dtype"]), params.grounding)
     reads_graphs = model.graph_path is not None or model.config.graph_text_in_prompt
     reported = cfg.splits[0]
+    # a split beside the reported one that this dataset lacks (the sample's open-vocabulary splits
+    # in STAR or AGQA) is left out, with a line
+    prepared = {p.name for p in split_dirs(shards)}
+    evaluated = [s for s in cfg.splits if s == reported or s in prepared]
+    for split in cfg.splits:
+        if split not in evaluated:
+            log(f"evaluate: no prepared split {split!r} in {shards}; left out")
     result: dict = {
         "split": reported,
-        "splits": list(cfg.splits),
+        "splits": evaluated,
         "variant": model.config.variant,
         "mlflow_run_id": config.get("mlflow_run_id"),
     }
     predictions: dict[str, list[dict]] = {}
-    for split in cfg.splits:
+    for split in evaluated:
         samples = list(itertools.islice(QuestionStream(f"{shards.rstrip('/')}/{split}"), cfg.limit_questions))
         log(f"evaluate: {len(samples)} {split} questions ({model.config.variant})")
         stats = RetrievalStats()
@@ -162,10 +192,10 @@ def run(
         if params.retrieval.enabled or (split == reported and cfg.compare_retrieval):
             retrieved = [retrieve(s, table, params.retrieval, stats) for s in samples]
         answered = retrieved if params.retrieval.enabled else samples
-        records = predict(model, prompts, collate, answered, cfg, autocast)
+        records = predict(model, prompts, collate, answered, cfg, autocast, grounder)
         # without graphs the counterfactual is the model itself
         shuffled = (
-            predict(model, prompts, collate, shuffled_graphs(answered, cfg.shuffle_seed), cfg, autocast)
+            predict(model, prompts, collate, shuffled_graphs(answered, cfg.shuffle_seed), cfg, autocast, grounder)
             if reads_graphs
             else records
         )
@@ -180,9 +210,12 @@ def run(
             "shuffled_graphs": scores(shuffled),
             "llm_input_tokens": {"graph": graph, "full_text": full_text},
             "compression": graph / max(1e-9, full_text),
+            "grounding": {"enabled": params.grounding.enabled, **grounding_report(records)},
         }
         if split == reported and cfg.compare_retrieval and retrieved is not None:
-            other = predict(model, prompts, collate, samples if params.retrieval.enabled else retrieved, cfg, autocast)
+            other = predict(
+                model, prompts, collate, samples if params.retrieval.enabled else retrieved, cfg, autocast, grounder
+            )
             on, off = (records, other) if params.retrieval.enabled else (other, records)
             result[split]["retrieval"] = {
                 "enabled": params.retrieval.enabled,
@@ -225,8 +258,9 @@ def type_table(by_type: dict) -> dict[str, float]:
 
 def headline(result: dict, train: dict, eval_seconds: float) -> dict:
     """The figures a terminal shows at a glance, on the reported split (test): accuracy, exact match,
-    multiple-choice accuracy, accuracy with another episode's graphs, accuracy per question type,
-    compression, and time. Short names: `dvc metrics show` prints one column each."""
+    multiple-choice accuracy, accuracy with another episode's graphs, accuracy per question type, the
+    accuracy on each open-vocabulary split (``test_novel_*``), compression, and time. Short names:
+    `dvc metrics show` prints one column each."""
     split = result[result["split"]]
     m = split["metrics"]
     return {
@@ -235,6 +269,11 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
         "mc_acc": m.get("multiple_choice_accuracy"),
         "shuffled": split["shuffled_graphs"]["metrics"]["accuracy"],
         **type_table(split["by_type"]["accuracy"]),
+        **{
+            name.removeprefix("test_"): result[name]["metrics"]["accuracy"]
+            for name in result["splits"]
+            if name.startswith("test_novel_")
+        },
         "compression": split["compression"],
         "train_s": train.get("train_seconds"),
         "eval_s": round(eval_seconds, 1),
@@ -260,6 +299,9 @@ def mlflow_metrics(result: dict) -> dict[str, float]:
         for key, value in {**block.get("retrieval", {}), **block.get("text", {})}.items():
             if isinstance(value, (int, float)) and not isinstance(value, bool):
                 out[f"{prefix}{key}"] = value
+        for key, value in block["grounding"].items():
+            if not isinstance(value, bool):
+                out[f"{prefix}grounding_{key}"] = value
     return {k.replace(" ", "_"): float(v) for k, v in out.items()}
 
 
