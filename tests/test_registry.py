@@ -1,4 +1,5 @@
 import json
+import re
 
 import pytest
 
@@ -198,6 +199,54 @@ def test_pyfunc_round_trip_answers_with_unseen_labels(saved_model, store, tmp_pa
     out = loaded.predict([{"episode": json.dumps(episode())}, {"episode": episode(), "question": "What is held?"}])
     assert [o["question"] for o in out] == ["Which machine did the person switch on?", "What is held?"]
     assert all(isinstance(o["answer"], str) and o["episode_id"] == "robot-7" for o in out)
+    assert all("explanation" not in o for o in out)
+    # explain: as a call parameter, and per record
+    (by_param,) = loaded.predict([{"episode": episode()}], params={"explain": True})
+    (by_record,) = loaded.predict([{"episode": episode(), "explain": True}])
+    for o in (by_param, by_record):
+        assert o["explanation"]["node"]["label"] in {"espresso machine", "kettle"}
+        assert o["explanation"]["attended_frames"]
+
+
+def test_explain_names_the_node_and_the_attended_frames(saved_model):
+    from dygenc.inference import Answerer, AnswerSettings
+
+    model_dir, params = saved_model
+    answerer = Answerer(model_dir, AnswerSettings.from_params(params))
+    ep = episode()
+    ep["frames"].append(
+        {
+            "t": 4.0,
+            "nodes": [{"id": "p", "label": "person"}, {"id": "k", "label": "kettle"}, {"id": "s", "label": "stove"}],
+            "edges": [{"source": "k", "target": "s", "label": "on"}],
+        }
+    )
+    (plain,) = answerer.answer(ep)
+    (out,) = answerer.answer(ep, explain=True)
+    assert out["answer"] == plain["answer"] and "explanation" not in plain
+    node, attended = out["explanation"]["node"], out["explanation"]["attended_frames"]
+    assert node["label"] in {"espresso machine", "kettle", "stove"}
+    appears_in = {"espresso machine": 1, "kettle": 2, "stove": 1}[node["label"]]  # frames holding the label
+    assert len(node["frames"]) == appears_in and list(node["node_ids"]) == node["frames"]
+    assert all(isinstance(i, int) and 0 <= i < 3 for i in node["node_ids"].values())
+    # three frames, the whole episode, each once: the attention over them sums to one
+    assert len({a["frame_id"] for a in attended}) == 3 and set(node["frames"]) <= {a["frame_id"] for a in attended}
+    weights = [a["weight"] for a in attended]
+    assert weights == sorted(weights, reverse=True) and sum(weights) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
+    from dataclasses import replace
+
+    from dygenc.inference import Answerer, AnswerSettings
+    from dygenc.params import GroundingParams
+
+    model_dir, params = saved_model
+    settings = replace(AnswerSettings.from_params(params), grounding=GroundingParams(enabled=True, min_similarity=-1.0))
+    out = Answerer(model_dir, settings).answer(episode(), ["What was held?", "Which machine was switched on?"])
+    for o in out:  # an untrained model generates noise: at similarity -1 grounding always finds a label
+        assert o["answer"].removesuffix(".").endswith(("espresso machine", "kettle")), o
+        assert "generated" in o
 
 
 def test_answer_command_end_to_end_and_its_errors(saved_model, tmp_path, capsys):
@@ -210,6 +259,12 @@ def test_answer_command_end_to_end_and_its_errors(saved_model, tmp_path, capsys)
     assert json.loads(line)["question"] == "Which machine did the person switch on?"
     assert main([*answer, "--episode", str(file), "--question", "What was held?", "--retrieval"]) == 0
     assert "What was held?" in capsys.readouterr().out
+    assert main([*answer, "--episode", str(file), "--explain"]) == 0
+    assert re.search(
+        r"node '(espresso machine|kettle)' \(cosine [-0-9.]+\) in frames .+; attended frames: ", capsys.readouterr().out
+    )
+    assert main([*answer, "--episode", str(file), "--explain", "--format", "jsonl"]) == 0
+    assert json.loads(capsys.readouterr().out)["explanation"]["node"]["node_ids"]
 
     cases = {
         "{broken\n": "malformed JSON",

@@ -1,0 +1,52 @@
+import pytest
+
+from dygenc.data.embeddings import Embedder
+from dygenc.data.graphs import Frame, Graph
+from dygenc.grounding import Grounder, episode_labels, object_slot
+from dygenc.params import GroundingParams
+
+
+@pytest.fixture(scope="module")
+def embedder(tmp_path_factory):
+    return Embedder("sentence-transformers/all-MiniLM-L6-v2", "float64", tmp_path_factory.mktemp("cache"))
+
+
+def test_object_slot_is_what_follows_the_last_the():
+    assert object_slot("The box.") == ("The ", "box")
+    assert object_slot("Took the paper/notebook.") == ("Took the ", "paper/notebook")
+    assert object_slot("Put the cup on the table!") == ("Put the cup on the ", "table")
+    assert object_slot("kettle") == ("", "kettle")
+
+
+def test_episode_labels_leave_out_the_person_and_repeats():
+    frames = [
+        Frame("1", 0.0, Graph(("person", "kettle", "stove"), ((0, 1, "holding"),))),
+        Frame("2", 1.0, Graph(("person", "stove", "marker"), ())),
+    ]
+    assert episode_labels(frames) == ["kettle", "stove", "marker"]
+
+
+def test_an_answer_outside_the_episode_is_mapped_to_its_nearest_label(embedder):
+    grounder = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3))
+    labels = ["washcloth", "screwdriver", "whiteboard"]
+    answers = ["Took the towel.", "The washcloth.", "The galaxy."]
+    near, exact, far = grounder.match(answers, [labels] * 3)
+    assert near.label == "washcloth" and not near.exact and near.similarity >= 0.3
+    assert grounder.ground(answers[0], near) == "Took the washcloth."
+    assert exact.exact and grounder.ground(answers[1], exact) == "The washcloth."
+    # below the threshold the answer stays as generated
+    strict = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.99))
+    assert strict.ground(answers[2], far) == "The galaxy."
+    assert grounder.match(["The box."], [[]]) == [None]
+
+
+def test_a_located_match_names_the_frames_and_node_ids(embedder):
+    frames = [
+        Frame("000010", 0.0, Graph(("person", "kettle"), ((0, 1, "holding"),))),
+        Frame("000020", 1.0, Graph(("person", "stove", "kettle"), ((2, 1, "on"),))),
+        Frame("000030", 2.0, Graph(("person", "stove"), ())),
+    ]
+    (match,) = Grounder(embedder, GroundingParams(True, 0.3)).match(["The teapot."], [episode_labels(frames)])
+    located = match.located(frames)
+    assert located["label"] == "kettle"
+    assert located["frames"] == ["000010", "000020"] and located["node_ids"] == {"000010": 1, "000020": 2}
