@@ -56,6 +56,7 @@ stages:
       - src/dygenc/io.py
       - src/dygenc/params.py
       - src/dygenc/precision.py
+      - src/dygenc/retrieval.py
       - src/dygenc/tracking.py
       - src/dygenc/training.py
       - src/dygenc/stages/align.py
@@ -108,6 +109,7 @@ stages:
       - src/dygenc/io.py
       - src/dygenc/params.py
       - src/dygenc/precision.py
+      - src/dygenc/retrieval.py
       - src/dygenc/tracking.py
       - src/dygenc/training.py
       - src/dygenc/stages/align.py      # the stage-1 file names

@@ -44,6 +44,11 @@ model:
   system_prompt: Answer briefly.   # short: every prompt token costs training time
   projector: aligned            # mlp (paper) | aligned (starts in the LLM's embedding space; needs align)
   prompt_choices: false         # list the answer choices in the prompt (paper: no)
+  subgraph_text:                # the question's PCST subgraph of the episode as text after the soft tokens (G-Retriever's hybrid)
+    enabled: false              # false: soft tokens only (the paper)
+    topk: 4                     # node prizes: the episode labels closest to the question
+    topk_e: 4                   # edge prizes
+    cost_e: 0.5                 # cost of an edge (higher: fewer edges kept)
   gnn:
     layers: 2                   # paper: 3 layers of 384 (half the speed, no better here)
     heads: 4

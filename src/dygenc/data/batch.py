@@ -20,6 +20,7 @@ from dygenc.data.prompts import EncodedPrompt, PromptBuilder, TokenBatch
 from dygenc.data.shards import QuestionSample
 from dygenc.errors import DataError
 from dygenc.model.config import ModelConfig
+from dygenc.retrieval import subgraph_text
 
 
 @dataclass
@@ -84,7 +85,8 @@ class Collator:
     soft tokens; ``prompts`` (absent for stage 1, which trains the graph path alone) builds the token
     ``layouts`` asked for: ``answer``, ``prompt``, ``choices``. ``count_text_tokens`` adds each
     question's full-text token count to its record (compression), which costs a tokenization of
-    ~1,000 tokens a question. ``flip_pe_signs`` (training) flips each graph's Laplacian eigenvectors
+    ~1,000 tokens a question. With ``model.subgraph_text`` each question's PCST subgraph of its episode
+    follows its soft tokens as text (its tokens count as graph tokens). ``flip_pe_signs`` (training) flips each graph's Laplacian eigenvectors
     by random signs, which are arbitrary (Dwivedi et al.). Sequences longer than ``max_graphs`` are
     refused here, naming the question, rather than running out of memory later.
     """
@@ -119,6 +121,11 @@ class Collator:
                     f"episode {sample.episode_id} question {sample.question.question_id} has "
                     f"{len(sample.frames)} graphs, more than runtime.max_graphs={self.max_graphs}"
                 )
+        notes = (
+            [subgraph_text(s, self.table, self.model.subgraph_text) for s in samples]
+            if self.model.subgraph_text.enabled and self.model.uses_graph_encoder
+            else [None] * len(samples)
+        )
         questions = [s.question for s in samples]
         candidates = list(dict.fromkeys(text for q in questions for text in [q.answer, *q.choices] if text))
         position = {text: i for i, text in enumerate(candidates)}
@@ -137,10 +144,10 @@ class Collator:
                 [r.index(a) if a in r else -1 for r, a in zip(rows, answer_index)], dtype=torch.long
             ),
             graphs=self._graphs(samples) if self.model.uses_graph_encoder else None,
-            records=[self._record(s) for s in samples],
+            records=[self._record(s, note) for s, note in zip(samples, notes)],
         )
         if self.layouts:
-            self._lay_out(batch, samples)
+            self._lay_out(batch, samples, notes)
         return batch
 
     # -- the graph part -------------------------------------------------------------------------------
@@ -189,36 +196,36 @@ class Collator:
         )
 
     # -- the prompts ----------------------------------------------------------------------------------
-    def _encoded(self, sample: QuestionSample, answer: str | None) -> EncodedPrompt:
+    def _encoded(self, sample: QuestionSample, answer: str | None, note: str | None) -> EncodedPrompt:
         cfg, q = self.model, sample.question
         question = f"{q.question} Choices: {'; '.join(q.choices)}." if cfg.prompt_choices and q.choices else q.question
         return self.prompts.encode(
             question,
             num_soft_tokens=cfg.soft_tokens_per_question(len(sample.frames)),
-            graph_text=sequence_text(sample) if cfg.graph_text_in_prompt else None,
+            graph_text=sequence_text(sample) if cfg.graph_text_in_prompt else note,
             answer=answer,
         )
 
-    def _lay_out(self, batch: Batch, samples: list[QuestionSample]) -> None:
+    def _lay_out(self, batch: Batch, samples: list[QuestionSample], notes: list[str | None]) -> None:
         n_soft = max(self.model.soft_tokens_per_question(len(s.frames)) for s in samples)
         everyone = list(range(len(samples)))
         if "answer" in self.layouts:
-            prompts = [self._encoded(s, s.question.answer or "") for s in samples]
+            prompts = [self._encoded(s, s.question.answer or "", n) for s, n in zip(samples, notes)]
             batch.answer_tokens = self.prompts.layout(prompts, everyone, n_soft, left_pad=False)
         if "prompt" in self.layouts:
-            prompts = [self._encoded(s, None) for s in samples]
+            prompts = [self._encoded(s, None, n) for s, n in zip(samples, notes)]
             batch.prompt_tokens = self.prompts.layout(prompts, everyone, n_soft, left_pad=True)
         if "choices" in self.layouts:
             prompts, owners = [], []
-            for b, s in enumerate(samples):
-                base = self._encoded(s, None)
+            for b, (s, note) in enumerate(zip(samples, notes)):
+                base = self._encoded(s, None, note)
                 for choice in s.question.choices:
                     prompts.append(EncodedPrompt(base.input_ids, base.soft_slots, self.prompts.answer_ids(choice)))
                     owners.append(b)
             if prompts:
                 batch.choice_tokens = self.prompts.layout(prompts, owners, n_soft, left_pad=False)
 
-    def _record(self, sample: QuestionSample) -> dict:
+    def _record(self, sample: QuestionSample, note: str | None) -> dict:
         q = sample.question
         record = {
             "question_id": q.question_id,
@@ -232,8 +239,13 @@ class Collator:
         if self.count_text_tokens and self.prompts is not None:
             full = self.prompts.count_tokens(sequence_text(sample))
             soft = self.model.soft_tokens_per_question(len(sample.frames))
-            record["graph_tokens"] = soft + 2 if soft else (full if self.model.graph_text_in_prompt else 0)
-            record["full_text_tokens"] = full  # the soft part counts <graph> and </graph> too
+            # the soft part counts <graph> and </graph> too, and the subgraph text with its " (" and ")"
+            note_tokens = self.prompts.count_tokens(f" ({note})") if note else 0
+            record["graph_tokens"] = (
+                soft + 2 + note_tokens if soft else (full if self.model.graph_text_in_prompt else 0)
+            )
+            record["subgraph_text_tokens"] = note_tokens
+            record["full_text_tokens"] = full
         return record
 
     def _rows(self, texts, sample: QuestionSample) -> list[int]:

@@ -3,7 +3,8 @@
 A prompt is ``Based on scene graph, <graph>{graph}</graph>, {question}`` in the tokenizer's own chat
 template (a plain fallback for base models), followed by the answer and the template's end-of-turn
 marker when the answer is trained or scored. The graph part is ``k`` soft-token slots between the
-graph special tokens (DyGEnc), the textualized graphs (text baselines), or nothing (question only).
+graph special tokens (DyGEnc; optionally followed by the question's retrieved subgraph as text, the
+hybrid), the textualized graphs (text baselines), or nothing (question only).
 
 Text that comes from users or data (questions, labels, answers) is tokenized with special-token
 parsing off, so a question that contains ``<|im_end|>`` or ``<graph>`` stays plain text and can never
@@ -100,9 +101,11 @@ class PromptBuilder:
     def encode(
         self, question: str, num_soft_tokens: int = 0, graph_text: str | None = None, answer: str | None = None
     ) -> EncodedPrompt:
+        """With soft tokens, ``graph_text`` (the retrieved subgraph) follows ``</graph>``; without,
+        it is the whole graph part (the text baselines)."""
         if num_soft_tokens:
             user = [*self.graph_prefix, self.graph_start, *[self.pad_id] * num_soft_tokens, self.graph_end]
-            user += self.plain(f", {question}")
+            user += self.plain(f" ({graph_text}), {question}" if graph_text else f", {question}")
         elif graph_text is not None:
             user = self.plain(f"Based on scene graph, {graph_text}, {question}")
         else:

@@ -48,6 +48,16 @@ class LoRAConfig:
 
 
 @dataclass
+class SubgraphTextConfig:
+    """The question's PCST subgraph of its whole episode, textualized after the soft tokens."""
+
+    enabled: bool  # false: soft tokens only (the paper)
+    topk: int  # node prizes: the labels most similar to the question
+    topk_e: int  # edge prizes
+    cost_e: float  # cost of an edge: higher keeps fewer
+
+
+@dataclass
 class ModelConfig:
     """Everything that decides the architecture of a DyGEnc (or of a baseline without graph encoder)."""
 
@@ -62,6 +72,7 @@ class ModelConfig:
     system_prompt: str
     projector: str  # mlp (the paper) | aligned (starts in the LLM's embedding space; needs stage 1)
     prompt_choices: bool  # list the answer choices in the prompt (the paper: no)
+    subgraph_text: SubgraphTextConfig  # G-Retriever's hybrid: the retrieved subgraph as text beside the soft tokens
     gnn: GraphEncoderConfig
     qformer: QFormerConfig
     lora: LoRAConfig

@@ -202,13 +202,14 @@ def run(
         n = len(records)
         graph = sum(r["graph_tokens"] for r in records) / max(1, n)
         full_text = sum(r["full_text_tokens"] for r in records) / max(1, n)
+        note = sum(r["subgraph_text_tokens"] for r in records) / max(1, n)
         result[split] = {
             "n_questions": n,
             "question_set": question_set(samples),
             "chance_multiple_choice": sum(1 / len(r["choices"]) for r in records if r["choices"]) / max(1, n),
             **scores(records),
             "shuffled_graphs": scores(shuffled),
-            "llm_input_tokens": {"graph": graph, "full_text": full_text},
+            "llm_input_tokens": {"graph": graph, "full_text": full_text, "subgraph_text": note},
             "compression": graph / max(1e-9, full_text),
             "grounding": {"enabled": params.grounding.enabled, **grounding_report(records)},
         }
