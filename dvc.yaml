@@ -38,6 +38,7 @@ stages:
       - src/dygenc/stages/embed.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
     params:
       - embed
@@ -120,6 +121,7 @@ stages:
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
       - src/dygenc/model/checkpoint.py
       - src/dygenc/model/config.py

@@ -31,6 +31,7 @@ embed:
   dtype: float64        # float64 | float32 (faster on a GPU; a vector then depends on its batch in the last bits)
   batch_size: 256
   cache_dir: null       # (encoder, text) cache; default $DYGENC_CACHE_DIR or ~/.cache/dygenc
+  rename_words: 0       # words of the encoder's vocabulary no split uses, embedded for train.rename_labels (0: none)
 
 model:
   variant: dygenc               # dygenc | full_text | zero_shot | question_only
@@ -95,6 +96,7 @@ train:                          # stage 2: the whole model
   shuffle_buffer: 2000
   episode_batches: true
   flip_pe_signs: false
+  rename_labels: 0.0            # share of training episodes whose objects are renamed on the fly to random words (0: the paper; needs embed.rename_words)
   val_accuracy_questions: 64    # greedy accuracy on the first N validation questions each epoch
   val_max_new_tokens: 12
   limit_train_batches: 1.0      # fraction of each epoch (costly variants)

@@ -59,6 +59,7 @@ class EmbedParams:
     dtype: str  # float64: vectors do not depend on the batch they were computed in (bit-identical runs)
     batch_size: int
     cache_dir: str | None  # (encoder, text) cache; null: $DYGENC_CACHE_DIR or ~/.cache/dygenc
+    rename_words: int  # words of the encoder's vocabulary no split uses, embedded for train.rename_labels
 
 
 @dataclass
@@ -96,6 +97,7 @@ class TrainParams:
     shuffle_buffer: int  # questions shuffled at once (whole episodes with episode_batches)
     episode_batches: bool
     flip_pe_signs: bool
+    rename_labels: float  # share of training episodes whose objects are renamed to random words (0: the paper)
     val_accuracy_questions: int  # greedy accuracy on the first N validation questions per epoch
     val_max_new_tokens: int
     limit_train_batches: float  # fraction of each epoch to train on (costly variants)

@@ -9,6 +9,7 @@ them; its LLM part fills the soft-token slots that the collator laid out in the 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -21,6 +22,10 @@ from dygenc.data.shards import QuestionSample
 from dygenc.errors import DataError
 from dygenc.model.config import ModelConfig
 from dygenc.retrieval import subgraph_text
+
+if TYPE_CHECKING:
+    from dygenc.data.embeddings import Embedder
+    from dygenc.data.renaming import LabelRenamer
 
 
 @dataclass
@@ -87,7 +92,9 @@ class Collator:
     question's full-text token count to its record (compression), which costs a tokenization of
     ~1,000 tokens a question. With ``model.subgraph_text`` each question's PCST subgraph of its episode
     follows its soft tokens as text (its tokens count as graph tokens). ``flip_pe_signs`` (training) flips each graph's Laplacian eigenvectors
-    by random signs, which are arbitrary (Dwivedi et al.). Sequences longer than ``max_graphs`` are
+    by random signs, which are arbitrary (Dwivedi et al.). ``rename`` (training) renames the objects
+    of some episodes to random words first; strings the table lacks (the renamed questions, answers
+    and choices) are then embedded through ``embedder``. Sequences longer than ``max_graphs`` are
     refused here, naming the question, rather than running out of memory later.
     """
 
@@ -102,6 +109,8 @@ class Collator:
         layouts: tuple[str, ...] = (),
         count_text_tokens: bool = False,
         flip_pe_signs: bool = False,
+        rename: LabelRenamer | None = None,
+        embedder: Embedder | None = None,
     ) -> None:
         unknown = set(layouts) - set(self.LAYOUTS)
         if unknown or (layouts and prompts is None):
@@ -113,8 +122,12 @@ class Collator:
         self.layouts = layouts
         self.count_text_tokens = count_text_tokens
         self.flip_pe_signs = flip_pe_signs
+        self.rename = rename
+        self.embedder = embedder
 
     def __call__(self, samples: list[QuestionSample]) -> Batch:
+        if self.rename is not None:
+            samples = self.rename(samples)
         for sample in samples:
             if len(sample.frames) > self.max_graphs:
                 raise DataError(
@@ -255,4 +268,9 @@ class Collator:
             raise DataError(f"episode {sample.episode_id}: {err.args[0]}; re-run `dygenc embed`") from None
 
     def _vectors(self, texts: list[str], sample: QuestionSample) -> Tensor:
-        return self.table.vectors[self._rows(texts, sample)].reshape(len(texts), self.table.dim)
+        missing = [t for t in dict.fromkeys(texts) if t not in self.table.index] if self.embedder else []
+        if not missing:
+            return self.table.vectors[self._rows(texts, sample)].reshape(len(texts), self.table.dim)
+        extra = dict(zip(missing, torch.from_numpy(self.embedder.embed(missing))))
+        rows = [self.table.vectors[self.table.index[t]] if t in self.table.index else extra[t] for t in texts]
+        return torch.stack(rows).reshape(len(texts), self.table.dim)

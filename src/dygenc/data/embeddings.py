@@ -148,9 +148,17 @@ class Embedder:
 
 
 class LabelTable:
-    """Strings and their vectors, as one matrix: ``index[text]`` is the row of ``vectors``."""
+    """Strings and their vectors, as one matrix: ``index[text]`` is the row of ``vectors``.
+    ``rename_words`` (among ``texts``) are the words label renaming draws from."""
 
-    def __init__(self, encoder: str, texts: list[str], vectors: np.ndarray, dtype: str = "float32"):
+    def __init__(
+        self,
+        encoder: str,
+        texts: list[str],
+        vectors: np.ndarray,
+        dtype: str = "float32",
+        rename_words: list[str] | None = None,
+    ):
         if len(texts) != len(vectors):
             raise ValueError(f"{len(texts)} texts but {len(vectors)} vectors")
         self.encoder = encoder
@@ -158,6 +166,7 @@ class LabelTable:
         self.texts = texts
         self.vectors = torch.from_numpy(np.ascontiguousarray(vectors, dtype=np.float32))
         self.index = {t: i for i, t in enumerate(texts)}
+        self.rename_words = list(rename_words or [])
 
     @property
     def dim(self) -> int:
@@ -173,7 +182,15 @@ class LabelTable:
         with atomic_dir(out) as tmp:
             save_file({"vectors": self.vectors.numpy()}, tmp / "vectors.safetensors")
             (tmp / "texts.json").write_text(
-                json.dumps({"encoder": self.encoder, "dtype": self.dtype, "dim": self.dim, "texts": self.texts}),
+                json.dumps(
+                    {
+                        "encoder": self.encoder,
+                        "dtype": self.dtype,
+                        "dim": self.dim,
+                        "texts": self.texts,
+                        "rename_words": self.rename_words,
+                    }
+                ),
                 encoding="utf-8",
             )
 
@@ -182,7 +199,7 @@ class LabelTable:
         path = Path(path)
         meta = load_json(path / "texts.json")
         vectors = load_file(str(path / "vectors.safetensors"))["vectors"]
-        return cls(meta["encoder"], list(meta["texts"]), vectors, meta["dtype"])
+        return cls(meta["encoder"], list(meta["texts"]), vectors, meta["dtype"], meta.get("rename_words", []))
 
 
 def laplacian_pe(graph: Graph, k: int) -> np.ndarray:

@@ -17,10 +17,11 @@ from safetensors.torch import load_file
 
 from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
-from dygenc.data.embeddings import LabelTable
+from dygenc.data.embeddings import Embedder, LabelTable
 from dygenc.data.prompts import PromptBuilder
+from dygenc.data.renaming import LabelRenamer
 from dygenc.data.shards import shard_info
-from dygenc.errors import DataError
+from dygenc.errors import DataError, ParamsError
 from dygenc.io import load_json, write_json
 from dygenc.model.checkpoint import assert_same_architecture, build_model, save_model
 from dygenc.model.dygenc import DyGEnc
@@ -95,6 +96,11 @@ def run(
     params.check_choices(["model", "runtime"])  # before any work: this stage reads both sections whole
     L.seed_everything(t.seed, workers=True)
     table = LabelTable.load(embeddings)
+    if t.rename_labels and not table.rename_words:
+        raise ParamsError(
+            f"train.rename_labels={t.rename_labels} renames labels to the words embed.rename_words embeds, but the "
+            f"embeddings in {embeddings} hold none: set embed.rename_words (e.g. 5000) and re-run `dygenc embed`"
+        )
     data = shard_info(shards)
     feature_dim = table.dim + data["lap_pe_k"]
     model, tokenizer = build_model(
@@ -105,13 +111,24 @@ def run(
     prompts = PromptBuilder(tokenizer, params.model.system_prompt)
     align_info = start_from_alignment(model, Path(align), table, prompts) if align else {"enabled": False}
 
-    def collator(layouts: tuple[str, ...], flip: bool = False) -> Collator:
-        return Collator(table, params.model, runtime.max_graphs, prompts, layouts, flip_pe_signs=flip)
+    def collator(layouts: tuple[str, ...], flip: bool = False, rename: LabelRenamer | None = None) -> Collator:
+        embedder = Embedder(table.encoder, table.dtype) if rename else None
+        return Collator(
+            table,
+            params.model,
+            runtime.max_graphs,
+            prompts,
+            layouts,
+            flip_pe_signs=flip,
+            rename=rename,
+            embedder=embedder,
+        )
 
+    rename = LabelRenamer(table.rename_words, t.rename_labels) if t.rename_labels else None
     dm = DyGEncDataModule(
         shards,
         batch_size=t.micro_batch_size,
-        train_collate=collator(("answer",), flip=t.flip_pe_signs),
+        train_collate=collator(("answer",), flip=t.flip_pe_signs, rename=rename),
         val_collate=collator(("answer", "prompt")),
         shuffle_buffer=t.shuffle_buffer,
         episode_batches=t.episode_batches,

@@ -1,0 +1,91 @@
+"""Label-renaming augmentation: objects renamed on the fly to random words while training, so that
+reading the label off the graph is the only way to name the answer.
+
+The word list is drawn once by the ``embed`` stage (``embed.rename_words``) from the text encoder's
+own vocabulary, without any word that any split's texts use (so no test word, the open-vocabulary
+splits' held-out words included, is ever trained on), and embedded into the label table: renamed
+graphs are looked up like any other. The renamed questions, answers and choices are new strings,
+embedded through the cached :class:`~dygenc.data.embeddings.Embedder` by the collator.
+"""
+
+from __future__ import annotations
+
+import random
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from dygenc.data.graphs import Frame, Graph
+from dygenc.data.shards import QuestionSample
+
+PERSON = "person"  # the subject of every question keeps its name
+_WORD = re.compile(r"[a-z]+")
+
+
+def draw_rename_words(vocabulary: Iterable[str], used_texts: Iterable[str], n: int, seed: int = 0) -> list[str]:
+    """``n`` lower-case alphabetic words of 4 to 12 letters from ``vocabulary`` (a tokenizer's
+    vocabulary) that no word of ``used_texts`` (every string of every split) is, sorted; fewer when
+    the vocabulary has fewer."""
+    used = {w for text in used_texts for w in _WORD.findall(text.lower())}
+    candidates = sorted({w for w in vocabulary if _WORD.fullmatch(w) and 4 <= len(w) <= 12 and w not in used})
+    return sorted(random.Random(seed).sample(candidates, min(n, len(candidates))))
+
+
+def rename_text(text: str, mapping: dict[str, str]) -> str:
+    """``text`` with every label of ``mapping`` (whole words, any case) replaced, a capital initial kept."""
+    if not mapping or not text:
+        return text
+    lower = {k.lower(): v for k, v in mapping.items()}
+    pattern = re.compile(
+        r"\b(" + "|".join(re.escape(k) for k in sorted(lower, key=len, reverse=True)) + r")\b", re.IGNORECASE
+    )
+
+    def swap(match: re.Match) -> str:
+        new = lower[match.group(0).lower()]
+        return new[0].upper() + new[1:] if match.group(0)[0].isupper() else new
+
+    return pattern.sub(swap, text)
+
+
+def rename_sample(sample: QuestionSample, mapping: dict[str, str]) -> QuestionSample:
+    """One question with its node labels renamed in its graphs, question, answer and choices (edge
+    labels, times and structure unchanged, so its Laplacian PE stays valid)."""
+    frames = [
+        Frame(f.frame_id, f.t, Graph(tuple(mapping.get(n, n) for n in f.graph.nodes), f.graph.edges))
+        for f in sample.frames
+    ]
+    q = sample.question
+    question = replace(
+        q,
+        question=rename_text(q.question, mapping),
+        answer=rename_text(q.answer, mapping) if q.answer else q.answer,
+        choices=[rename_text(c, mapping) for c in q.choices],
+    )
+    return replace(sample, frames=frames, question=question)
+
+
+class LabelRenamer:
+    """Renames, with probability ``probability`` per episode of a batch, every node label of the
+    episode but the person to distinct random words, the same for all of its questions (so the
+    batch still encodes each of its graphs once). Draws from numpy's generator, which Lightning seeds."""
+
+    def __init__(self, words: Sequence[str], probability: float) -> None:
+        if not 0 <= probability <= 1:
+            raise ValueError(f"renaming probability {probability} is not in [0, 1]")
+        self.words = list(words)
+        self.probability = probability
+
+    def __call__(self, samples: list[QuestionSample]) -> list[QuestionSample]:
+        mappings: dict[str, dict[str, str]] = {}
+        out = []
+        for sample in samples:
+            if sample.episode_id not in mappings:
+                labels = list(dict.fromkeys(n for f in sample.frames for n in f.graph.nodes if n != PERSON))
+                renamed = np.random.random() < self.probability and len(labels) <= len(self.words)
+                picks = np.random.choice(len(self.words), len(labels), replace=False) if renamed else []
+                mappings[sample.episode_id] = {label: self.words[i] for label, i in zip(labels, picks)}
+            mapping = mappings[sample.episode_id]
+            out.append(rename_sample(sample, mapping) if mapping else sample)
+        return out
