@@ -17,7 +17,7 @@ from dygenc.cli import main
 from dygenc.params import Params, ParamsError, load_params, to_dict
 
 PROJECT_PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
-GRID_CHOICES = "choose one of: temporal, query_tokens, components, learning, profiles"
+GRID_CHOICES = "choose one of: temporal, query_tokens, components, learning, profiles, open_vocabulary"
 TABLE_HEADER = "| Setup | Interaction | Sequence | Prediction | Feasibility | Avg. | Shuffled | Compr. | Train s |"
 
 
@@ -80,6 +80,15 @@ TE_METRICS = {
 }
 
 
+OPEN_VOCABULARY_METRICS = {
+    "eval/accuracy": 0.71,
+    "eval/test_novel_objects/accuracy": 0.64,
+    "eval/test_novel_verbs/accuracy": 0.5,
+    "eval/llm_input_tokens": 31.25,
+    "eval/compression": 0.0312,
+}
+
+
 @pytest.fixture(scope="module")
 def store(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """An MLflow store with the temporal grid's rope and te train runs, beside runs the table must skip."""
@@ -96,6 +105,7 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> dict:
     log_run(client, experiment, 4_000, train_tags("temporal", "ape"), {"eval/compression": 0.1})  # never evaluated
     log_run(client, experiment, 5_000, train_tags("temporal", "rope", stage="align"), {"eval/accuracy": 0.9})
     log_run(client, experiment, 6_000, train_tags("query_tokens", "k1"), {"eval/accuracy": 0.8})
+    log_run(client, experiment, 7_000, train_tags("open_vocabulary", "subgraph text"), OPEN_VOCABULARY_METRICS)
     return {"uri": uri, "params": write_params(tmp_path, uri), "rope": rope, "te": te}
 
 
@@ -126,6 +136,17 @@ def test_grid_table_prints_and_writes_the_paper_shaped_markdown(store, tmp_path,
     assert out.read_text(encoding="utf-8") == expected
 
 
+def test_open_vocabulary_table_shows_each_split_and_the_llm_tokens(store, capsys):
+    assert main(["--params", str(store["params"]), "grid", "table", "open_vocabulary"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "**Grid open_vocabulary (5 variants)**",
+        "",
+        "| Setup | In-vocab test | Novel objects | Novel verbs | LLM tokens | Compr. |",
+        "|---|---|---|---|---|---|",
+        "| subgraph text | 0.71 | 0.64 | 0.50 | 31.2 | 0.031x |",
+    ]
+
+
 def test_grid_table_of_a_grid_without_runs_has_the_header_only(store, capsys):
     assert main(["--params", str(store["params"]), "grid", "table", "learning"]) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -152,6 +173,7 @@ def test_grids_hold_the_papers_variants():
         "components": ["zero_shot", "full_text", "GE", "GE+TE", "GE+SE", "GE+TE+SE", "question_only"],
         "learning": ["default", "no stage 1", "mlp projector", "question-agnostic queries", "mean pooling", "paper"],
         "profiles": ["paper"],
+        "open_vocabulary": ["paper", "renaming", "subgraph text", "grounding", "all three"],
     }
     paper = variant_params(load_params(PROJECT_PARAMS), GRIDS["profiles"]["paper"])
     assert (paper.align.enabled, paper.model.qformer.question_aware, paper.model.gnn.pooling) == (False, False, "mean")

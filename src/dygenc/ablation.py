@@ -29,6 +29,7 @@ _NO_GRAPH = {
     "align.enabled": False,
     "model.projector": "mlp",
 }
+_RENAMING = {"embed.rename_words": 5000, "train.rename_labels": 0.5}
 # The paper's architecture and recipe (profiles/paper.yaml: no stage 1, question-agnostic queries,
 # mean pooling, an MLP projector, one learning rate of 2e-5, a warm-up epoch, 5 epochs).
 _PAPER = overlay_settings(PROFILES / "paper.yaml")
@@ -70,7 +71,16 @@ GRIDS: dict[str, dict[str, dict]] = {
     },
     # whole recipes: the paper's, for comparison
     "profiles": {"paper": dict(_PAPER)},
+    # objects and verbs never seen in training (the sample's test_novel_* splits): each mechanism alone, then all
+    "open_vocabulary": {
+        "paper": {},
+        "renaming": _RENAMING,
+        "subgraph text": {"model.subgraph_text.enabled": True},
+        "grounding": {"grounding.enabled": True},
+        "all three": {**_RENAMING, "model.subgraph_text.enabled": True, "grounding.enabled": True},
+    },
 }
+NOVEL_SPLITS = ("test_novel_objects", "test_novel_verbs")
 
 
 def grid(name: str) -> dict[str, dict]:
@@ -190,12 +200,28 @@ def table(rows: list[dict], title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def open_vocabulary_table(rows: list[dict], title: str) -> str:
+    """Markdown table: accuracy on the in-vocabulary test split and on each open-vocabulary split
+    (with the share of it grounding would reach), the LLM's graph tokens a question and compression."""
+    header = ["Setup", "In-vocab test", "Novel objects", "Novel verbs", "LLM tokens", "Compr."]
+    lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        cells = [r["variant"], _fmt(r.get("eval/accuracy"))]
+        cells += [_fmt(r.get(f"eval/{split}/accuracy")) for split in NOVEL_SPLITS]
+        tokens, compression = r.get("eval/llm_input_tokens"), r.get("eval/compression")
+        cells.append(f"{tokens:.1f}" if tokens is not None else "-")
+        cells.append(f"{compression:.3f}x" if compression is not None else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _fmt(value) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
 def write_table(name: str, base: Params, out: str | Path | None) -> str:
-    text = table(results(name, base), f"Grid {name} ({len(grid(name))} variants)")
+    render = open_vocabulary_table if name == "open_vocabulary" else table
+    text = render(results(name, base), f"Grid {name} ({len(grid(name))} variants)")
     if out:
         from dygenc.io import atomic_file
 

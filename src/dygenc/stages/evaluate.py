@@ -297,6 +297,7 @@ def mlflow_metrics(result: dict) -> dict[str, float]:
                 out[f"{prefix}{name}_by_type_{group}"] = value
         out[f"{prefix}answer_tokens"] = block["metrics"]["answer_tokens"]
         out[f"{prefix}compression"] = block["compression"]
+        out[f"{prefix}llm_input_tokens"] = block["llm_input_tokens"]["graph"]
         for key, value in {**block.get("retrieval", {}), **block.get("text", {})}.items():
             if isinstance(value, (int, float)) and not isinstance(value, bool):
                 out[f"{prefix}{key}"] = value
