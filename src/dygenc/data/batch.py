@@ -136,7 +136,7 @@ class Collator:
                 )
         notes = (
             [subgraph_text(s, self.table, self.model.subgraph_text) for s in samples]
-            if self.model.subgraph_text.enabled and self.model.uses_graph_encoder
+            if self.prompts is not None and self.model.subgraph_text.enabled and self.model.uses_graph_encoder
             else [None] * len(samples)
         )
         questions = [s.question for s in samples]
