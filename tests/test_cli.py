@@ -64,8 +64,10 @@ def pipeline(tmp_path_factory):
 
 def test_prepare_writes_split_shards_and_stats(pipeline):
     stats = json.loads((pipeline / "prepare.json").read_text())
-    assert set(stats) == {"train", "val", "test"}
+    assert set(stats) == {"train", "val", "test", "test_novel_objects", "test_novel_verbs"}
     assert stats["train"]["questions"] == 40 and stats["val"]["questions"] == 20 and stats["test"]["questions"] == 20
+    assert stats["test_novel_objects"]["questions"] == stats["test_novel_verbs"]["questions"] == 8
+    assert stats["test_novel_objects"]["max_graphs_cap"] is None  # test splits are never capped
     assert stats["train"]["duplicate_frames"] > 0 and stats["train"]["max_graphs_cap"] == 60
     assert stats["val"]["max_graphs_cap"] == 60 and stats["test"]["max_graphs_cap"] is None
     assert json.loads((pipeline / "shards" / "stats.json").read_text()) == stats
@@ -91,9 +93,9 @@ def assert_disjoint(members):
                 assert not set(members[a][1]) & set(members[b][1]), f"{a} and {b} share question ids"
 
 
-def test_the_three_splits_share_no_video_and_no_question(pipeline):
+def test_the_splits_share_no_video_and_no_question(pipeline):
     members = split_members(pipeline / "shards")
-    assert set(members) == {"train", "val", "test"}
+    assert set(members) == {"train", "val", "test", "test_novel_objects", "test_novel_verbs"}
     assert_disjoint(members)
 
 
