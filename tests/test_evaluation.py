@@ -189,8 +189,7 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert summary["accuracy"] == test["metrics"]["accuracy"] and summary["compression"] == test["compression"]
     assert summary["mc_acc"] == test["metrics"]["multiple_choice_accuracy"]
     assert summary["exact"] == test["metrics"]["exact_match"]
-    assert {"shuffled", "Interaction", "eval_s", "train_s", "novel_objects", "novel_verbs"} <= set(summary)
-    assert summary["novel_objects"] == novel[0]["metrics"]["accuracy"]
+    assert {"shuffled", "Interaction", "eval_s", "train_s"} <= set(summary)
 
 
 def test_metrics_of_a_record():

@@ -259,9 +259,8 @@ def type_table(by_type: dict) -> dict[str, float]:
 
 def headline(result: dict, train: dict, eval_seconds: float) -> dict:
     """The figures a terminal shows at a glance, on the reported split (test): accuracy, exact match,
-    multiple-choice accuracy, accuracy with another episode's graphs, accuracy per question type, the
-    accuracy on each open-vocabulary split (``test_novel_*``), compression, and time. Short names:
-    `dvc metrics show` prints one column each."""
+    multiple-choice accuracy, accuracy with another episode's graphs, accuracy per question type,
+    compression, and time. Short names: `dvc metrics show` prints one column each."""
     split = result[result["split"]]
     m = split["metrics"]
     return {
@@ -270,11 +269,6 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
         "mc_acc": m.get("multiple_choice_accuracy"),
         "shuffled": split["shuffled_graphs"]["metrics"]["accuracy"],
         **type_table(split["by_type"]["accuracy"]),
-        **{
-            name.removeprefix("test_"): result[name]["metrics"]["accuracy"]
-            for name in result["splits"]
-            if name.startswith("test_novel_")
-        },
         "compression": split["compression"],
         "train_s": train.get("train_seconds"),
         "eval_s": round(eval_seconds, 1),
