@@ -180,7 +180,8 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert len(lines) == 80 and {"prediction", "answer", "correct", "exact", "hedged", "type"} <= set(lines[0])
     assert {r["split"] for r in lines} == {"test", "val", "test_novel_objects", "test_novel_verbs"}
     assert all(r["mc_choice"] in r["choices"] for r in lines)
-    assert all(r["prediction"] == r["generated"] and r["grounded_label"] for r in lines)
+    assert all(r["prediction"] == r["generated"] for r in lines)  # grounding is off: reported, not applied
+    assert all((r["grounded_label"] is None) == (not r["generated"].strip(" .!?,;:")) for r in lines)
     assert json.loads((tmp_path / "plots" / "accuracy_by_type.json").read_text())
     assert test["compression"] == pytest.approx(
         test["llm_input_tokens"]["graph"] / test["llm_input_tokens"]["full_text"]

@@ -2,7 +2,7 @@ import pytest
 
 from dygenc.data.embeddings import Embedder
 from dygenc.data.graphs import Frame, Graph
-from dygenc.grounding import Grounder, episode_labels, object_slot
+from dygenc.grounding import Grounder, episode_labels, object_slots
 from dygenc.params import GroundingParams
 
 
@@ -11,11 +11,14 @@ def embedder(tmp_path_factory):
     return Embedder("sentence-transformers/all-MiniLM-L6-v2", "float64", tmp_path_factory.mktemp("cache"))
 
 
-def test_object_slot_is_what_follows_the_last_the():
-    assert object_slot("The box.") == ("The ", "box")
-    assert object_slot("Took the paper/notebook.") == ("Took the ", "paper/notebook")
-    assert object_slot("Put the cup on the table!") == ("Put the cup on the ", "table")
-    assert object_slot("kettle") == ("", "kettle")
+def test_object_slots_are_the_final_word_runs():
+    assert object_slots("The box.") == [("", "The box"), ("The", "box")]
+    assert object_slots("took paper/notebook") == [("", "took paper/notebook"), ("took", "paper/notebook")]
+    assert object_slots("put the cup on the table!")[-2:] == [
+        ("put the cup on", "the table"),
+        ("put the cup on the", "table"),
+    ]
+    assert len(object_slots("put the cup on the table!")) == 4 and object_slots("") == []
 
 
 def test_episode_labels_leave_out_the_person_and_repeats():
@@ -29,14 +32,17 @@ def test_episode_labels_leave_out_the_person_and_repeats():
 def test_an_answer_outside_the_episode_is_mapped_to_its_nearest_label(embedder):
     grounder = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3))
     labels = ["washcloth", "screwdriver", "whiteboard"]
-    answers = ["Took the towel.", "The washcloth.", "The galaxy."]
-    near, exact, far = grounder.match(answers, [labels] * 3)
+    answers = ["Took the towel.", "took towel", "The washcloth.", "rinsed washcloth", "The galaxy."]
+    near, bare, exact, verb_phrase, far = grounder.match(answers, [labels] * 5)
     assert near.label == "washcloth" and not near.exact and near.similarity >= 0.3
     assert grounder.ground(answers[0], near) == "Took the washcloth."
-    assert exact.exact and grounder.ground(answers[1], exact) == "The washcloth."
+    assert grounder.ground(answers[1], bare) == "took washcloth"  # the verb stays
+    # an answer that names a label of its episode is left as generated, verb and all
+    assert exact.exact and grounder.ground(answers[2], exact) == "The washcloth."
+    assert verb_phrase.exact and grounder.ground(answers[3], verb_phrase) == "rinsed washcloth"
     # below the threshold the answer stays as generated
     strict = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.99))
-    assert strict.ground(answers[2], far) == "The galaxy."
+    assert strict.ground(answers[4], far) == "The galaxy."
     assert grounder.match(["The box."], [[]]) == [None]
 
 

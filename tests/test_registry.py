@@ -203,8 +203,9 @@ def test_pyfunc_round_trip_answers_with_unseen_labels(saved_model, store, tmp_pa
     # explain: as a call parameter, and per record
     (by_param,) = loaded.predict([{"episode": episode()}], params={"explain": True})
     (by_record,) = loaded.predict([{"episode": episode(), "explain": True}])
-    for o in (by_param, by_record):
-        assert o["explanation"]["node"]["label"] in {"espresso machine", "kettle"}
+    for o in (by_param, by_record):  # an untrained model may say nothing, which names no node
+        node = o["explanation"]["node"]
+        assert (node["label"] in {"espresso machine", "kettle"}) if o["answer"].strip() else node is None
         assert o["explanation"]["attended_frames"]
 
 
@@ -224,10 +225,11 @@ def test_explain_names_the_node_and_the_attended_frames(saved_model):
     (plain,) = answerer.answer(ep)
     (out,) = answerer.answer(ep, explain=True)
     assert out["answer"] == plain["answer"] and "explanation" not in plain
+    answerer.prompts.decode = lambda ids: ["took the kettle"] * len(ids)  # what a trained model would say
+    (out,) = answerer.answer(ep, explain=True)
     node, attended = out["explanation"]["node"], out["explanation"]["attended_frames"]
-    assert node["label"] in {"espresso machine", "kettle", "stove"}
-    appears_in = {"espresso machine": 1, "kettle": 2, "stove": 1}[node["label"]]  # frames holding the label
-    assert len(node["frames"]) == appears_in and list(node["node_ids"]) == node["frames"]
+    assert node["label"] == "kettle" and node["exact"]
+    assert len(node["frames"]) == 2 and list(node["node_ids"]) == node["frames"]  # the frames holding a kettle
     assert all(isinstance(i, int) and 0 <= i < 3 for i in node["node_ids"].values())
     # three frames, the whole episode, each once: the attention over them sums to one
     assert len({a["frame_id"] for a in attended}) == 3 and set(node["frames"]) <= {a["frame_id"] for a in attended}
@@ -243,10 +245,11 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
 
     model_dir, params = saved_model
     settings = replace(AnswerSettings.from_params(params), grounding=GroundingParams(enabled=True, min_similarity=-1.0))
-    out = Answerer(model_dir, settings).answer(episode(), ["What was held?", "Which machine was switched on?"])
-    for o in out:  # an untrained model generates noise: at similarity -1 grounding always finds a label
-        assert o["answer"].removesuffix(".").endswith(("espresso machine", "kettle")), o
-        assert "generated" in o
+    answerer = Answerer(model_dir, settings)
+    answerer.prompts.decode = lambda ids: ["picked up the teapot", "turned on the coffee maker"][: len(ids)]
+    out = answerer.answer(episode(), ["What was held?", "Which machine was switched on?"])
+    assert [o["generated"] for o in out] == ["picked up the teapot", "turned on the coffee maker"]
+    assert [o["answer"] for o in out] == ["picked up the kettle", "turned on the espresso machine"]
 
 
 def test_answer_command_end_to_end_and_its_errors(saved_model, tmp_path, capsys):
@@ -260,11 +263,11 @@ def test_answer_command_end_to_end_and_its_errors(saved_model, tmp_path, capsys)
     assert main([*answer, "--episode", str(file), "--question", "What was held?", "--retrieval"]) == 0
     assert "What was held?" in capsys.readouterr().out
     assert main([*answer, "--episode", str(file), "--explain"]) == 0
-    assert re.search(
-        r"node '(espresso machine|kettle)' \(cosine [-0-9.]+\) in frames .+; attended frames: ", capsys.readouterr().out
-    )
+    # an untrained model may say nothing: then it names no node, and the attended frames still print
+    named = r"(node '(espresso machine|kettle)' \(cosine [-0-9.]+\) in frames .+|no node)"
+    assert re.search(named + r"; attended frames: \S+ \(0\.\d+\)", capsys.readouterr().out)
     assert main([*answer, "--episode", str(file), "--explain", "--format", "jsonl"]) == 0
-    assert json.loads(capsys.readouterr().out)["explanation"]["node"]["node_ids"]
+    assert len(json.loads(capsys.readouterr().out)["explanation"]["attended_frames"]) == 2
 
     cases = {
         "{broken\n": "malformed JSON",

@@ -1,17 +1,16 @@
 """Answers grounded in the episode's own graphs: the object an answer names, found among the
 episode's node labels through the text encoder.
 
-A generated answer names its object last (``The box.``, ``Took the box.``): that slot is compared by
-cosine with the embeddings of the episode's node labels (the person aside). With ``grounding.enabled``
-a slot that is no label of the episode is replaced by the nearest label when their similarity is at
-least ``grounding.min_similarity``: a model that emits a training-vocabulary word ("towel") for an
+A generated answer names its object last (``The box.``, ``took box``): an answer that contains a node
+label of its episode (the person aside) names it; otherwise each run of its final words is compared by
+cosine with the embeddings of the episode's labels, and with ``grounding.enabled`` the closest run is
+replaced by its nearest label when their similarity is at least ``grounding.min_similarity``: a model that emits a training-vocabulary word ("towel") for an
 object it never saw ("washcloth") is mapped back to the graph. The same match tells a robot which node
 (label, frames, node ids) the answer is about (``dygenc answer --explain``).
 """
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -22,16 +21,15 @@ from dygenc.data.graphs import Frame, normalize_answer
 from dygenc.params import GroundingParams
 
 PERSON = "person"  # the subject of every question, never its answer
-_LAST_THE = re.compile(r"^(.*\bthe\s+)(.+?)[\s.!?,;:]*$", re.IGNORECASE | re.DOTALL)
+MAX_SLOT_WORDS = 4  # the longest run of final words tried as the answer's object
 
 
-def object_slot(answer: str) -> tuple[str, str]:
-    """(text before the object, the object) of an answer: what follows its last "the", else all of
-    it, without the closing punctuation."""
-    match = _LAST_THE.match(answer.strip())
-    if match:
-        return match.group(1), match.group(2)
-    return "", answer.strip().rstrip(".!?,;: ")
+def object_slots(answer: str) -> list[tuple[str, str]]:
+    """(text kept before, candidate object) for each run of the answer's final words, up to
+    ``MAX_SLOT_WORDS``, without the closing punctuation: an answer names its object last
+    ("The box.", "took box", "Took the box.")."""
+    words = answer.strip().rstrip(".!?,;: ").split()
+    return [(" ".join(words[:i]), " ".join(words[i:])) for i in range(max(0, len(words) - MAX_SLOT_WORDS), len(words))]
 
 
 def episode_labels(frames: Sequence[Frame]) -> list[str]:
@@ -41,11 +39,13 @@ def episode_labels(frames: Sequence[Frame]) -> list[str]:
 
 @dataclass
 class Match:
-    """The episode label an answer names: exactly (similarity 1) or the nearest by cosine."""
+    """The episode label an answer names: one it contains (``exact``, similarity 1), else the label
+    nearest by cosine to one of its final word runs, which ``before`` precedes."""
 
     label: str
     similarity: float
     exact: bool
+    before: str = ""
 
     def located(self, frames: Sequence[Frame]) -> dict:
         """The label with the frames it appears in and its node id in each (what a robot acts on)."""
@@ -68,23 +68,25 @@ class Grounder:
 
     def match(self, answers: Sequence[str], labels: Sequence[Sequence[str]]) -> list[Match | None]:
         """Per answer the label of its episode (``labels[i]``) it names; None without labels."""
-        slots = [object_slot(a)[1] for a in answers]
-        texts = list(dict.fromkeys([*slots, *(label for row in labels for label in row)]))
+        slots = [object_slots(a) for a in answers]
+        texts = [t for row in slots for _, t in row] + [label for row in labels for label in row]
+        texts = list(dict.fromkeys(texts))
         vectors = self.embedder.embed(texts) if texts else np.zeros((0, 1), dtype=np.float32)
         vectors = vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), 1e-12)
         row = {t: i for i, t in enumerate(texts)}
         out: list[Match | None] = []
-        for slot, candidates in zip(slots, labels):
-            if not candidates:
+        for answer, runs, candidates in zip(answers, slots, labels):
+            if not candidates or not runs:
                 out.append(None)
                 continue
-            same = [c for c in candidates if normalize_answer(c) == normalize_answer(slot)]
-            if same:
-                out.append(Match(same[0], 1.0, True))
+            said = f" {normalize_answer(answer)} "
+            named = [c for c in candidates if normalize_answer(c) and f" {normalize_answer(c)} " in said]
+            if named:  # the answer names a label of the episode: the longest one it names
+                out.append(Match(max(named, key=len), 1.0, True))
                 continue
-            sims = vectors[[row[c] for c in candidates]] @ vectors[row[slot]]
-            best = int(np.argmax(sims))
-            out.append(Match(candidates[best], float(sims[best]), False))
+            sims = vectors[[row[c] for c in candidates]] @ vectors[[row[t] for _, t in runs]].T  # [labels, runs]
+            best_label, best_run = np.unravel_index(int(np.argmax(sims)), sims.shape)
+            out.append(Match(candidates[best_label], float(sims[best_label, best_run]), False, runs[best_run][0]))
         return out
 
     def ground(self, answer: str, match: Match | None) -> str:
@@ -92,5 +94,5 @@ class Grounder:
         (whether grounding is on is the caller's choice); else the answer as generated."""
         if match is None or match.exact or match.similarity < self.params.min_similarity:
             return answer
-        before, _ = object_slot(answer)
-        return f"{before}{match.label}."
+        end = "." if answer.rstrip().endswith(".") else ""
+        return f"{match.before} {match.label}".strip() + end
