@@ -38,6 +38,7 @@ stages:
       - src/dygenc/stages/embed.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
     params:
       - embed
@@ -56,6 +57,7 @@ stages:
       - src/dygenc/io.py
       - src/dygenc/params.py
       - src/dygenc/precision.py
+      - src/dygenc/retrieval.py
       - src/dygenc/tracking.py
       - src/dygenc/training.py
       - src/dygenc/stages/align.py
@@ -108,6 +110,7 @@ stages:
       - src/dygenc/io.py
       - src/dygenc/params.py
       - src/dygenc/precision.py
+      - src/dygenc/retrieval.py
       - src/dygenc/tracking.py
       - src/dygenc/training.py
       - src/dygenc/stages/align.py      # the stage-1 file names
@@ -118,6 +121,7 @@ stages:
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
       - src/dygenc/model/checkpoint.py
       - src/dygenc/model/config.py
@@ -147,6 +151,7 @@ stages:
       - src/dygenc/errors.py
       - src/dygenc/io.py
       - src/dygenc/params.py
+      - src/dygenc/grounding.py
       - src/dygenc/precision.py
       - src/dygenc/retrieval.py
       - src/dygenc/tracking.py
@@ -170,6 +175,7 @@ stages:
     params:
       - evaluate
       - retrieval
+      - grounding
       - runtime.precision
       - runtime.attn_implementation
       - runtime.merge_lora
@@ -209,6 +215,7 @@ stages:
       - metrics/eval.json
       - src/dygenc/cli.py
       - src/dygenc/errors.py
+      - src/dygenc/grounding.py
       - src/dygenc/inference.py
       - src/dygenc/io.py
       - src/dygenc/params.py
@@ -234,6 +241,7 @@ stages:
     params:
       - registry
       - retrieval
+      - grounding
       - evaluate.max_new_tokens
       - runtime.precision
       - runtime.attn_implementation

@@ -8,6 +8,7 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
   train_questions: 2000
   val_questions: 400            # early stopping, the best checkpoint, the champion gate
   test_questions: 400           # the reported figures: never used to choose anything
+  novel_questions: 200          # each of test_novel_objects / test_novel_verbs: held-out object / verb words (0: none)
   questions_per_type: 2         # at most this many questions of each type per episode
 
 prepare:
@@ -16,6 +17,8 @@ prepare:
     train: train        # STAR: {train: train, val: train, test: val} (STAR's test answers are hidden)
     val: val            # AGQA: {train: train, val: train, test: test} (AGQA has no val split)
     test: test
+    test_novel_objects: test_novel_objects   # the sample's open-vocabulary splits (sample.novel_questions)
+    test_novel_verbs: test_novel_verbs
   val_fraction: 0.1     # where val and train read one raw split: the share of its videos val takes
   max_graphs: 60        # questions with more unique graphs are dropped from the capped splits
   capped_splits: [train, val]
@@ -28,6 +31,7 @@ embed:
   dtype: float64        # float64 | float32 (faster on a GPU; a vector then depends on its batch in the last bits)
   batch_size: 256
   cache_dir: null       # (encoder, text) cache; default $DYGENC_CACHE_DIR or ~/.cache/dygenc
+  rename_words: 0       # words of the encoder's vocabulary no split uses, embedded for train.rename_labels (0: none)
 
 model:
   variant: dygenc               # dygenc | full_text | zero_shot | question_only
@@ -41,6 +45,11 @@ model:
   system_prompt: Answer briefly.   # short: every prompt token costs training time
   projector: aligned            # mlp (paper) | aligned (starts in the LLM's embedding space; needs align)
   prompt_choices: false         # list the answer choices in the prompt (paper: no)
+  subgraph_text:                # the question's PCST subgraph of the episode as text after the soft tokens (G-Retriever's hybrid)
+    enabled: false              # false: soft tokens only (the paper)
+    topk: 4                     # node prizes: the episode labels closest to the question
+    topk_e: 4                   # edge prizes
+    cost_e: 0.5                 # cost of an edge (higher: fewer edges kept)
   gnn:
     layers: 2                   # paper: 3 layers of 384 (half the speed, no better here)
     heads: 4
@@ -87,6 +96,7 @@ train:                          # stage 2: the whole model
   shuffle_buffer: 2000
   episode_batches: true
   flip_pe_signs: false
+  rename_labels: 0.0            # share of training episodes whose objects are renamed on the fly to random words (0: the paper; needs embed.rename_words)
   val_accuracy_questions: 64    # greedy accuracy on the first N validation questions each epoch
   val_max_new_tokens: 12
   limit_train_batches: 1.0      # fraction of each epoch (costly variants)
@@ -104,8 +114,12 @@ runtime:                        # how and where the model stages run (align, tra
   merge_lora: true              # answering and evaluation fold LoRA into the LLM's weights at load (false: adapter beside them)
   greedy_loop: true             # greedy decoding as one forward per token over the KV cache (false: HF generate; same tokens)
 
+grounding:                      # evaluate and answer: the answer's object mapped onto the episode's own node labels
+  enabled: false                # false: the answer as generated (the paper)
+  min_similarity: 0.3           # MiniLM cosine a label needs to replace an answer that names no label of the episode
+
 evaluate:
-  splits: [test, val]           # the first is the reported split; val chose the checkpoint and the champion
+  splits: [test, test_novel_objects, test_novel_verbs, val]   # the first is the reported split; val chose the checkpoint and the champion
   limit_questions: null         # evaluate on the first N questions only (costly variants)
   batch_size: 32
   max_new_tokens: 20

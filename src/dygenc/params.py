@@ -37,6 +37,7 @@ class SampleParams:
     train_questions: int
     val_questions: int
     test_questions: int
+    novel_questions: int  # each open-vocabulary test split (held-out objects / verbs); 0: none
     questions_per_type: int  # at most this many questions of each type per episode
 
 
@@ -60,6 +61,7 @@ class EmbedParams:
     dtype: str  # float64: vectors do not depend on the batch they were computed in (bit-identical runs)
     batch_size: int
     cache_dir: str | None  # (encoder, text) cache; null: $DYGENC_CACHE_DIR or ~/.cache/dygenc
+    rename_words: int  # words of the encoder's vocabulary no split uses, embedded for train.rename_labels
 
 
 @dataclass
@@ -97,6 +99,7 @@ class TrainParams:
     shuffle_buffer: int  # questions shuffled at once (whole episodes with episode_batches)
     episode_batches: bool
     flip_pe_signs: bool
+    rename_labels: float  # share of training episodes whose objects are renamed to random words (0: the paper)
     val_accuracy_questions: int  # greedy accuracy on the first N validation questions per epoch
     val_max_new_tokens: int
     limit_train_batches: float  # fraction of each epoch to train on (costly variants)
@@ -130,6 +133,14 @@ class RetrievalParams:
     topk: int
     topk_e: int
     cost_e: float
+
+
+@dataclass
+class GroundingParams:
+    """Generated answers mapped to the nearest node label of their episode (text encoder cosine)."""
+
+    enabled: bool  # false: the answer as generated (the paper)
+    min_similarity: float  # a label at least this similar replaces an answer that names no label of the episode
 
 
 @dataclass
@@ -223,6 +234,7 @@ class Params:
     train: TrainParams
     runtime: RuntimeParams
     retrieval: RetrievalParams
+    grounding: GroundingParams
     evaluate: EvaluateParams
     mlflow: MLflowParams
     registry: RegistryParams

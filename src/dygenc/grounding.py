@@ -1,0 +1,98 @@
+"""Answers grounded in the episode's own graphs: the object an answer names, found among the
+episode's node labels through the text encoder.
+
+A generated answer names its object last (``The box.``, ``took box``): an answer that contains a node
+label of its episode (the person aside) names it; otherwise each run of its final words is compared by
+cosine with the embeddings of the episode's labels, and with ``grounding.enabled`` the closest run is
+replaced by its nearest label when their similarity is at least ``grounding.min_similarity``: a model that emits a training-vocabulary word ("towel") for an
+object it never saw ("washcloth") is mapped back to the graph. The same match tells a robot which node
+(label, frames, node ids) the answer is about (``dygenc answer --explain``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from dygenc.data.embeddings import Embedder
+from dygenc.data.graphs import Frame, normalize_answer
+from dygenc.params import GroundingParams
+
+PERSON = "person"  # the subject of every question, never its answer
+MAX_SLOT_WORDS = 4  # the longest run of final words tried as the answer's object
+
+
+def object_slots(answer: str) -> list[tuple[str, str]]:
+    """(text kept before, candidate object) for each run of the answer's final words, up to
+    ``MAX_SLOT_WORDS``, without the closing punctuation: an answer names its object last
+    ("The box.", "took box", "Took the box.")."""
+    words = answer.strip().rstrip(".!?,;: ").split()
+    return [(" ".join(words[:i]), " ".join(words[i:])) for i in range(max(0, len(words) - MAX_SLOT_WORDS), len(words))]
+
+
+def episode_labels(frames: Sequence[Frame]) -> list[str]:
+    """The distinct node labels of a graph sequence but the person, in order of first appearance."""
+    return list(dict.fromkeys(label for f in frames for label in f.graph.nodes if label != PERSON))
+
+
+@dataclass
+class Match:
+    """The episode label an answer names: one it contains (``exact``, similarity 1), else the label
+    nearest by cosine to one of its final word runs, which ``before`` precedes."""
+
+    label: str
+    similarity: float
+    exact: bool
+    before: str = ""
+
+    def located(self, frames: Sequence[Frame]) -> dict:
+        """The label with the frames it appears in and its node id in each (what a robot acts on)."""
+        nodes = {f.frame_id: f.graph.nodes.index(self.label) for f in frames if self.label in f.graph.nodes}
+        return {
+            "label": self.label,
+            "similarity": round(self.similarity, 4),
+            "exact": self.exact,
+            "frames": list(nodes),
+            "node_ids": nodes,
+        }
+
+
+class Grounder:
+    """Matches answers to episode labels through the (cached) text encoder."""
+
+    def __init__(self, embedder: Embedder, params: GroundingParams) -> None:
+        self.embedder = embedder
+        self.params = params
+
+    def match(self, answers: Sequence[str], labels: Sequence[Sequence[str]]) -> list[Match | None]:
+        """Per answer the label of its episode (``labels[i]``) it names; None without labels."""
+        slots = [object_slots(a) for a in answers]
+        texts = [t for row in slots for _, t in row] + [label for row in labels for label in row]
+        texts = list(dict.fromkeys(texts))
+        vectors = self.embedder.embed(texts) if texts else np.zeros((0, 1), dtype=np.float32)
+        vectors = vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), 1e-12)
+        row = {t: i for i, t in enumerate(texts)}
+        out: list[Match | None] = []
+        for answer, runs, candidates in zip(answers, slots, labels):
+            if not candidates or not runs:
+                out.append(None)
+                continue
+            said = f" {normalize_answer(answer)} "
+            named = [c for c in candidates if normalize_answer(c) and f" {normalize_answer(c)} " in said]
+            if named:  # the answer names a label of the episode: the longest one it names
+                out.append(Match(max(named, key=len), 1.0, True))
+                continue
+            sims = vectors[[row[c] for c in candidates]] @ vectors[[row[t] for _, t in runs]].T  # [labels, runs]
+            best_label, best_run = np.unravel_index(int(np.argmax(sims)), sims.shape)
+            out.append(Match(candidates[best_label], float(sims[best_label, best_run]), False, runs[best_run][0]))
+        return out
+
+    def ground(self, answer: str, match: Match | None) -> str:
+        """The answer with its object replaced by the matched label where the match is close enough
+        (whether grounding is on is the caller's choice); else the answer as generated."""
+        if match is None or match.exact or match.similarity < self.params.min_similarity:
+            return answer
+        end = "." if answer.rstrip().endswith(".") else ""
+        return f"{match.before} {match.label}".strip() + end
