@@ -5,7 +5,7 @@
 
 sample:                 # the embedded STAR-format sample written by `dygenc sample data`
   seed: 7
-  train_questions: 2000
+  train_questions: 8000
   val_questions: 400            # early stopping, the best checkpoint, the champion gate
   test_questions: 400           # the reported figures: never used to choose anything
   novel_questions: 200          # each of test_novel_objects / test_novel_verbs: held-out object / verb words (0: none)
@@ -55,7 +55,7 @@ model:
     heads: 4
     hidden_dim: 192
     dropout: 0.1
-    pooling: attention          # mean (paper) | attention
+    pooling: question           # mean (paper) | attention | question (the gate also reads the question)
   qformer:
     layers: 2
     heads: 4
@@ -70,7 +70,7 @@ model:
 
 align:                          # stage 1: graph path alone against answer embeddings (false: the paper)
   enabled: true
-  epochs: 40                    # ~8 s each on 2 cores (30: val 0.72-0.74, 45: 0.755)
+  epochs: 10                    # ~30 s each on 2 cores at 8,000 questions (15: val 0.837)
   batch_size: 32
   lr: 0.0005
   weight_decay: 0.05
@@ -81,7 +81,7 @@ align:                          # stage 1: graph path alone against answer embed
   flip_pe_signs: false          # random Laplacian-PE signs per graph while training
 
 train:                          # stage 2: the whole model
-  epochs: 2
+  epochs: 3                     # each an eighth of the training split (limit_train_batches)
   batch_size: 32
   micro_batch_size: 32
   lr: 0.001                     # LoRA and the graph special tokens (paper: 2e-5 on 60k questions)
@@ -91,7 +91,7 @@ train:                          # stage 2: the whole model
   betas: [0.9, 0.95]
   warmup_epochs: 0.1            # paper: 1.0 (stage 1 already did the warming up)
   grad_clip: 0.1
-  patience: 2
+  patience: 1
   seed: 0
   shuffle_buffer: 2000
   episode_batches: true
@@ -99,7 +99,7 @@ train:                          # stage 2: the whole model
   rename_labels: 0.0            # share of training episodes whose objects are renamed on the fly to random words (0: the paper; needs embed.rename_words)
   val_accuracy_questions: 64    # greedy accuracy on the first N validation questions each epoch
   val_max_new_tokens: 12
-  limit_train_batches: 1.0      # fraction of each epoch (costly variants)
+  limit_train_batches: 0.125    # fraction of each epoch: validation and early stopping after each eighth
 
 runtime:                        # how and where the model stages run (align, train, evaluate)
   accelerator: auto
@@ -115,7 +115,7 @@ runtime:                        # how and where the model stages run (align, tra
   greedy_loop: true             # greedy decoding as one forward per token over the KV cache (false: HF generate; same tokens)
 
 grounding:                      # evaluate and answer: the answer's object mapped onto the episode's own node labels
-  enabled: false                # false: the answer as generated (the paper)
+  enabled: true                 # false: the answer as generated (the paper)
   min_similarity: 0.3           # MiniLM cosine a label needs to replace an answer that names no label of the episode
 
 evaluate:
