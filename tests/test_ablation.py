@@ -171,7 +171,16 @@ def test_grids_hold_the_papers_variants():
         "temporal": ["te", "ape", "rope"],
         "query_tokens": ["k1", "k2", "k4", "k16"],
         "components": ["zero_shot", "full_text", "GE", "GE+TE", "GE+SE", "GE+TE+SE", "question_only"],
-        "learning": ["default", "no stage 1", "mlp projector", "question-agnostic queries", "mean pooling", "paper"],
+        "learning": [
+            "default",
+            "no stage 1",
+            "mlp projector",
+            "question-agnostic queries",
+            "mean pooling",
+            "questions one by one",
+            "no grounding",
+            "paper",
+        ],
         "profiles": ["paper"],
         "open_vocabulary": ["paper", "renaming", "subgraph text", "grounding", "all three"],
     }

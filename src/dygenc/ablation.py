@@ -65,15 +65,18 @@ GRIDS: dict[str, dict[str, dict]] = {
         "mlp projector": {"model.projector": "mlp"},
         "question-agnostic queries": {"model.qformer.question_aware": False},
         "mean pooling": {"model.gnn.pooling": "mean"},
+        "questions one by one": {"align.episode_batches": False, "train.episode_batches": False},
+        "no grounding": {"grounding.enabled": False},
         "paper": dict(_PAPER),
     },
     # whole recipes: the paper's, for comparison
     "profiles": {"paper": dict(_PAPER)},
     # objects and verbs never seen in training (the sample's test_novel_* splits): each mechanism alone, then all
+    # (each names grounding: the demo's params.yaml grounds answers, the paper does not)
     "open_vocabulary": {
-        "paper": {},
-        "renaming": _RENAMING,
-        "subgraph text": {"model.subgraph_text.enabled": True},
+        "paper": {"grounding.enabled": False},
+        "renaming": {**_RENAMING, "grounding.enabled": False},
+        "subgraph text": {"model.subgraph_text.enabled": True, "grounding.enabled": False},
         "grounding": {"grounding.enabled": True},
         "all three": {**_RENAMING, "model.subgraph_text.enabled": True, "grounding.enabled": True},
     },

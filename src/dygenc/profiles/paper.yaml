@@ -2,7 +2,7 @@
 #   dygenc grid run profiles   (the grids read it; dvc exp run -S each key to run it by hand)
 # No stage 1, question-agnostic Q-Former queries, mean pooling, an MLP projector, the encoder of the
 # authors' code (3 layers of 384), one learning rate of 2e-5, one warm-up epoch and 5 epochs with
-# early stopping after 2 epochs without improvement.
+# early stopping after 2 epochs without improvement, whole epochs, answers as generated (no grounding).
 model:
   graph_dim: 384
   projector: mlp
@@ -21,3 +21,6 @@ train:
   projector_lr: null
   warmup_epochs: 1.0
   patience: 2
+  limit_train_batches: 1.0
+grounding:
+  enabled: false
