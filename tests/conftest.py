@@ -193,6 +193,7 @@ TINY_MODEL = {
     "model.qformer.ffn_mult": 2,
     "model.qformer.question_aware": True,
     "runtime.precision": "32-true",
+    "train.limit_train_batches": 1.0,  # the demo's eighth of an epoch is less than one batch of tiny data
 }
 
 
@@ -274,7 +275,9 @@ def make_tiny_project(root: Path, tiny_llm_dir: Path, items=("dvc.yaml", "params
     params["model"]["gnn"].update(layers=2, heads=2, hidden_dim=32)
     params["model"]["qformer"].update(heads=2, ffn_mult=2)
     params["align"].update(epochs=1, batch_size=16)
-    params["train"].update(epochs=1, batch_size=16, micro_batch_size=16, val_accuracy_questions=8)
+    params["train"].update(
+        epochs=1, batch_size=16, micro_batch_size=16, val_accuracy_questions=8, limit_train_batches=1.0
+    )
     params["runtime"].update(precision="32-true")
     params["evaluate"].update(max_new_tokens=3)
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))

@@ -150,7 +150,7 @@ def test_open_vocabulary_table_shows_each_split_and_the_llm_tokens(store, capsys
 def test_grid_table_of_a_grid_without_runs_has_the_header_only(store, capsys):
     assert main(["--params", str(store["params"]), "grid", "table", "learning"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines == ["**Grid learning (6 variants)**", "", TABLE_HEADER, "|---|---|---|---|---|---|---|---|---|"]
+    assert lines == ["**Grid learning (8 variants)**", "", TABLE_HEADER, "|---|---|---|---|---|---|---|---|---|"]
 
 
 @pytest.mark.parametrize("base_name", ["paper profile", "project"])

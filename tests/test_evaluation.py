@@ -174,8 +174,8 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert 0 <= test["retrieval"]["nodes_kept"] <= 1
     assert [b["n_questions"] for b in novel] == [16, 16]
     for block in (test, val, *novel):
-        assert block["grounding"]["enabled"] is False
-        assert block["grounding"]["accuracy_generated"] == block["metrics"]["accuracy"]
+        assert block["grounding"]["enabled"] is True  # params.yaml grounds the answers it reports
+        assert block["grounding"]["accuracy_grounded"] == block["metrics"]["accuracy"]
     lines = [json.loads(line) for line in (tmp_path / "eval" / "predictions.jsonl").read_text().splitlines()]
     assert len(lines) == 80 and {"prediction", "answer", "correct", "exact", "hedged", "type"} <= set(lines[0])
     assert {r["split"] for r in lines} == {"test", "val", "test_novel_objects", "test_novel_verbs"}
