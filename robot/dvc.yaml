@@ -19,7 +19,7 @@ stages:
 
   robot_prepare:
     wdir: ..
-    cmd: dygenc prepare -S prepare.dataset=episodes -S 'prepare.splits=[val]' -S prepare.max_graphs=null --raw artifacts/robot/episodes.jsonl --out artifacts/robot/shards --metrics metrics/robot_prepare.json
+    cmd: dygenc prepare -S prepare.dataset=episodes -S 'prepare.splits={"val":"val"}' -S prepare.max_graphs=null --raw artifacts/robot/episodes.jsonl --out artifacts/robot/shards --metrics metrics/robot_prepare.json
     deps:
       - artifacts/robot/episodes.jsonl
       - src/dygenc/cli.py

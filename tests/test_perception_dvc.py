@@ -44,3 +44,20 @@ def test_the_robot_pipeline_runs_when_named(project):
     assert "Running stage 'robot/dvc.yaml:robot_episodes'" in robot
     assert "dygenc perceive data/robot/*.mp4 --questions data/robot/questions.jsonl" in robot
     assert "Running stage 'prepare'" not in robot  # the main pipeline stays as it is
+
+
+def test_the_robot_prepare_stage_prepares_an_episode_file(tmp_path, monkeypatch):
+    """robot_prepare's command as dvc.yaml writes it, on an episode file in place of perceive's output."""
+    import shlex
+
+    import yaml
+
+    from dygenc.cli import main
+
+    cmd = yaml.safe_load((ROOT / "robot" / "dvc.yaml").read_text())["stages"]["robot_prepare"]["cmd"]
+    argv = shlex.split(cmd)[1:]
+    argv[argv.index("--raw") + 1] = str(ROOT / "examples" / "episode.jsonl")
+    monkeypatch.chdir(tmp_path)
+    assert main(["--params", str(ROOT / "params.yaml"), *argv]) == 0
+    assert (tmp_path / "artifacts" / "robot" / "shards" / "val").is_dir()
+    assert (tmp_path / "metrics" / "robot_prepare.json").is_file()
