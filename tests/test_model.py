@@ -210,18 +210,22 @@ def test_a_sequence_longer_than_the_cap_is_refused_at_load_time(tiny_params, dat
         data.batch(data.questions("train", 4), tiny_params.model, max_graphs=2)
 
 
-def test_checkpoint_round_trip_and_mismatch_names_both_sides(tiny_params, data, tmp_path):
-    model, prompts = model_for(tiny_params, data)
-    model.eval()
-    batch = small_batch(data, model, prompts, n=2)
-    info = {
+def model_info(data) -> dict:
+    """What the train stage records beside a saved model, for the sample's data."""
+    return {
         "feature_dim": data.feature_dim,
         "question_dim": data.table.dim,
         "text_encoder": "x",
         "text_encoder_dtype": "float64",
         "lap_pe_k": 4,
     }
-    save_model(tmp_path / "model", model, info)
+
+
+def test_checkpoint_round_trip_and_mismatch_names_both_sides(tiny_params, data, tmp_path):
+    model, prompts = model_for(tiny_params, data)
+    model.eval()
+    batch = small_batch(data, model, prompts, n=2)
+    save_model(tmp_path / "model", model, model_info(data))
     loaded, _, config = load_model(tmp_path / "model", "auto")
     assert config["text_encoder"] == "x"
     assert torch.allclose(model.soft_tokens(batch), loaded.soft_tokens(batch), atol=1e-6)
@@ -358,14 +362,7 @@ def test_merged_greedy_loop_answers_token_for_token_as_generate(data, tmp_path, 
         params = project_params(**{"model.num_query_tokens": 2})
     model, prompts = model_for(params, data)
     _trained_looking(model)
-    info = {
-        "feature_dim": data.feature_dim,
-        "question_dim": data.table.dim,
-        "text_encoder": "x",
-        "text_encoder_dtype": "float64",
-        "lap_pe_k": 4,
-    }
-    save_model(tmp_path / "model", model, info)
+    save_model(tmp_path / "model", model, model_info(data))
     reference, _, _ = load_model(tmp_path / "model", "eager", merge_lora=False)
     batch = small_batch(data, reference, prompts, n=6)  # prompts of several lengths: left padding
     assert not batch.prompt_tokens.attention_mask.all()
