@@ -379,3 +379,37 @@ def test_merged_greedy_loop_answers_token_for_token_as_generate(data, tmp_path, 
         assert torch.equal(fast.generate(batch, 8, stops, prompts.pad_id), want), attention
         assert torch.equal(fast.generate(single, 8, stops, prompts.pad_id), want_single), attention
     assert torch.equal(reference.generate(batch, 8, stops, prompts.pad_id), want)  # the loop over the adapter
+
+
+@pytest.mark.parametrize("attention", ["eager", "sdpa"])
+def test_choice_scores_from_the_prompt_cache_equal_a_forward_of_prompt_and_choice(data, tmp_path, attention):
+    from dygenc.data.prompts import EncodedPrompt
+
+    params = project_params(**TINY_MODEL, **{"model.llm": str(save_tiny_llm(tmp_path / "llm", 0.5))})
+    model, prompts = model_for(params, data)
+    _trained_looking(model)
+    model.llm.set_attn_implementation(attention)
+    model.eval()
+    samples = [s for s in data.questions("train", 12) if s.question.choices][:5]
+    batch = data.batch(samples, model.config, prompts, layouts=("prompt", "choices"))
+    assert not batch.prompt_tokens.attention_mask.all()  # left-padded prompts
+    choices = batch.choice_tokens
+    assert not choices.attention_mask.all()  # choices of several lengths
+    soft = model.soft_tokens(batch)
+    cached = model.choice_logprobs(batch, model.prefill(batch, soft))
+    # the reference: every choice appended to its own copy of the prompt, one forward pass each
+    rows, owners = [], []
+    for b, s in enumerate(samples):
+        for choice in s.question.choices:
+            base = data.batch([s], model.config, prompts, layouts=("prompt",)).prompt_tokens
+            ids = base.input_ids[0].tolist()
+            rows.append(
+                EncodedPrompt(ids, range(base.soft_dst.min(), base.soft_dst.max() + 1), prompts.answer_ids(choice))
+            )
+            owners.append(b)
+    tokens = prompts.layout(rows, owners, model.config.soft_tokens_per_question(1), left_pad=False)
+    logp = torch.log_softmax(model(batch, tokens, soft).float(), dim=-1).gather(1, tokens.targets[:, None]).squeeze(1)
+    total = torch.zeros(tokens.rows).index_add_(0, tokens.target_row, logp)
+    count = torch.zeros(tokens.rows).index_add_(0, tokens.target_row, torch.ones_like(logp))
+    torch.testing.assert_close(cached, total / count, rtol=1e-5, atol=1e-5)
+    assert cached.shape == (choices.input_ids.shape[0],) and len(set(cached.tolist())) > 1

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from dygenc.data.embeddings import LabelTable
 from dygenc.data.graphs import textualize
-from dygenc.data.prompts import EncodedPrompt, PromptBuilder, TokenBatch
+from dygenc.data.prompts import Continuations, EncodedPrompt, PromptBuilder, TokenBatch
 from dygenc.data.shards import QuestionSample
 from dygenc.errors import DataError
 from dygenc.model.config import ModelConfig
@@ -64,7 +64,7 @@ class Batch:
     graphs: GraphBatch | None = None
     answer_tokens: TokenBatch | None = None  # prompt + answer, right-padded: the loss
     prompt_tokens: TokenBatch | None = None  # prompt alone, left-padded: generation
-    choice_tokens: TokenBatch | None = None  # prompt + each choice: multiple-choice scoring
+    choice_tokens: Continuations | None = None  # each choice after its prompt: multiple-choice scoring
     records: list[dict] = field(default_factory=list)
 
     @property
@@ -115,6 +115,8 @@ class Collator:
         unknown = set(layouts) - set(self.LAYOUTS)
         if unknown or (layouts and prompts is None):
             raise ValueError(f"layouts {sorted(unknown) or layouts} need a PromptBuilder and one of {self.LAYOUTS}")
+        if "choices" in layouts and "prompt" not in layouts:
+            raise ValueError("the choices layout continues the prompt layout: ask for both")
         self.table = table
         self.model = model
         self.max_graphs = max_graphs
@@ -229,14 +231,10 @@ class Collator:
             prompts = [self._encoded(s, None, n) for s, n in zip(samples, notes)]
             batch.prompt_tokens = self.prompts.layout(prompts, everyone, n_soft, left_pad=True)
         if "choices" in self.layouts:
-            prompts, owners = [], []
-            for b, (s, note) in enumerate(zip(samples, notes)):
-                base = self._encoded(s, None, note)
-                for choice in s.question.choices:
-                    prompts.append(EncodedPrompt(base.input_ids, base.soft_slots, self.prompts.answer_ids(choice)))
-                    owners.append(b)
-            if prompts:
-                batch.choice_tokens = self.prompts.layout(prompts, owners, n_soft, left_pad=False)
+            choices = [(b, choice) for b, s in enumerate(samples) for choice in s.question.choices]
+            if choices:
+                owners, texts = zip(*choices)
+                batch.choice_tokens = self.prompts.continuations(list(texts), list(owners))
 
     def _record(self, sample: QuestionSample, note: str | None) -> dict:
         q = sample.question

@@ -58,6 +58,19 @@ class TokenBatch:
         return TokenBatch(**{name: value.to(device) for name, value in vars(self).items()})
 
 
+@dataclass
+class Continuations:
+    """R token sequences that continue prompts already in the LLM's cache (each answer choice after
+    its question's prompt), right-padded to C tokens; every real token is scored."""
+
+    input_ids: Tensor  # [R, C]
+    attention_mask: Tensor  # [R, C]
+    question_of: Tensor  # [R] prompt of each row
+
+    def to(self, device) -> Continuations:
+        return Continuations(**{name: value.to(device) for name, value in vars(self).items()})
+
+
 class PromptBuilder:
     """Tokenizes prompts for one tokenizer (which must already hold the graph special tokens)."""
 
@@ -117,6 +130,18 @@ class PromptBuilder:
 
     def answer_ids(self, answer: str) -> list[int]:
         return self.plain(answer) + self.turn_end_ids
+
+    def continuations(self, answers: list[str], question_of: list[int]) -> Continuations:
+        """Each answer (with the end-of-turn marker, as trained) as the continuation of the prompt of
+        question ``question_of[r]``."""
+        sequences = [self.answer_ids(a) for a in answers]
+        width = max(len(s) for s in sequences)
+        ids = torch.full((len(sequences), width), self.pad_id, dtype=torch.long)
+        mask = torch.zeros((len(sequences), width), dtype=torch.long)
+        for r, sequence in enumerate(sequences):
+            ids[r, : len(sequence)] = torch.tensor(sequence)
+            mask[r, : len(sequence)] = 1
+        return Continuations(ids, mask, torch.tensor(question_of, dtype=torch.long))
 
     def count_tokens(self, text: str) -> int:
         return len(self.plain(text))

@@ -25,7 +25,8 @@ from dygenc.data.prompts import TokenBatch
 from dygenc.errors import ParamsError
 from dygenc.model.config import ModelConfig
 from dygenc.model.graph_encoder import GraphTransformer
-from dygenc.model.llm import greedy_decode, text_to_embedding_map
+from dygenc.model.llm import Prefix, continuation_logprobs, greedy_decode, text_to_embedding_map
+from dygenc.model.llm import prefill as prefill_llm
 from dygenc.model.projector import Projector
 from dygenc.model.qformer import QFormer
 from dygenc.model.temporal import FrameContext, build_temporal_encoding
@@ -162,6 +163,21 @@ class DyGEnc(nn.Module):
         return self._base.get_output_embeddings()(hidden.flatten(0, 1)[tokens.target_pos])
 
     @torch.no_grad()
+    def prefill(self, batch: Batch, soft: Tensor | None = None) -> Prefix:
+        """``batch.prompt_tokens`` through the LLM once, for :meth:`generate` and :meth:`choice_logprobs`."""
+        tokens = batch.prompt_tokens
+        embeds = self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft)
+        return prefill_llm(self._base, embeds, tokens.attention_mask)
+
+    @torch.no_grad()
+    def choice_logprobs(self, batch: Batch, prefix: Prefix) -> Tensor:
+        """[R] mean log-likelihood per token of each row of ``batch.choice_tokens`` (an answer choice
+        and the end-of-turn marker) after its question's prompt."""
+        choices = batch.choice_tokens
+        logp = continuation_logprobs(self._base, prefix, choices)
+        return logp.sum(1) / choices.attention_mask.sum(1)
+
+    @torch.no_grad()
     def generate(
         self,
         batch: Batch,
@@ -170,17 +186,18 @@ class DyGEnc(nn.Module):
         pad_id: int,
         soft: Tensor | None = None,
         loop: bool = True,
+        prefix: Prefix | None = None,
     ) -> Tensor:
         """Greedy answers: generated token ids [B, <= max_new_tokens] for ``batch.prompt_tokens``, each
         row ending at its first stop token and ``pad_id`` after it. ``loop`` decodes with
-        :func:`greedy_decode` (one forward per token over the KV cache); ``loop=False`` with Hugging
-        Face ``generate``, the reference it matches token for token."""
-        tokens = batch.prompt_tokens
-        embeds = self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft)
+        :func:`greedy_decode` (one forward per token over the KV cache), from ``prefix`` when the
+        prompts were already run (which it extends); ``loop=False`` with Hugging Face ``generate``,
+        the reference it matches token for token, which runs the prompts itself."""
         if loop:
-            return greedy_decode(self._base, embeds, tokens.attention_mask, max_new_tokens, stop_ids, pad_id)
+            return greedy_decode(self._base, prefix or self.prefill(batch, soft), max_new_tokens, stop_ids, pad_id)
+        tokens = batch.prompt_tokens
         return self.llm.generate(
-            inputs_embeds=embeds,
+            inputs_embeds=self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft),
             attention_mask=tokens.attention_mask,
             max_new_tokens=max_new_tokens,
             do_sample=False,

@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dygenc.data.prompts import GRAPH_END, GRAPH_START
+from dygenc.data.prompts import GRAPH_END, GRAPH_START, Continuations
 from dygenc.errors import ParamsError
 from dygenc.io import atomic_dir, default_cache_dir
 from dygenc.model.config import LoRAConfig
@@ -134,44 +136,98 @@ def text_to_embedding_map(text_vectors: Tensor, token_ids: list[list[int]], llm:
     return solution[:-1], solution[-1]
 
 
+@dataclass
+class Prefix:
+    """Left-padded prompts run through the LLM once: what greedy decoding and choice scoring both
+    continue from, so the prompt is never encoded twice."""
+
+    logits: Tensor  # [B, V] next-token logits after each prompt
+    cache: object  # the prompts' KV cache (a transformers Cache)
+    mask: Tensor  # [B, T] the prompts' attention mask
+    position: Tensor  # [B, 1] position of each prompt's last token
+    full: bool  # no padding: decoding passes no mask at all, as ``generate`` does
+
+
 @torch.no_grad()
-def greedy_decode(
-    llm: nn.Module, embeds: Tensor, attention_mask: Tensor, max_new_tokens: int, stop_ids: list[int], pad_id: int
-) -> Tensor:
+def prefill(llm: nn.Module, embeds: Tensor, attention_mask: Tensor) -> Prefix:
+    """embeds: [B, T, d] left-padded prompts; attention_mask: [B, T]. Positions follow ``generate``:
+    the mask's running count."""
+    from transformers import DynamicCache
+
+    mask = attention_mask.long()
+    position = (mask.cumsum(-1) - 1).masked_fill(mask == 0, 0)
+    full = bool(mask.all())
+    cache = DynamicCache(config=llm.config)
+    logits = llm(
+        inputs_embeds=embeds,
+        attention_mask=None if full else mask,
+        position_ids=position,
+        cache=cache,
+        use_cache=True,
+        logits_to_keep=1,
+    ).logits[:, -1]
+    return Prefix(logits, cache, mask, position[:, -1:], full)
+
+
+@torch.no_grad()
+def greedy_decode(llm: nn.Module, prefix: Prefix, max_new_tokens: int, stop_ids: list[int], pad_id: int) -> Tensor:
     """What ``llm.generate(inputs_embeds=..., do_sample=False)`` returns, without its per-token
     machinery (logits processors, stopping criteria objects, input preparation): a 135M model with 30
     layers spends its time on Python and kernel launches per token, not on arithmetic.
 
-    embeds: [B, T, d] left-padded prompts; attention_mask: [B, T] -> ids [B, <= max_new_tokens], a
-    finished row continued with ``pad_id``. Positions follow ``generate``: the mask's running count.
+    -> ids [B, <= max_new_tokens], a finished row continued with ``pad_id``. Extends
+    ``prefix.cache`` in place: score choices from the prefix first.
     """
-    from transformers import DynamicCache
-
-    rows = embeds.shape[0]
-    mask = attention_mask.long()
-    position = (mask.cumsum(-1) - 1).masked_fill(mask == 0, 0)
-    full = bool(mask.all())  # no padding: no mask at all, as generate does
-    stop = torch.tensor(stop_ids, device=embeds.device)
-    done = torch.zeros(rows, dtype=torch.bool, device=embeds.device)
-    cache = DynamicCache(config=llm.config)
-    step: dict[str, Tensor] = {"inputs_embeds": embeds}
+    logits, cache, mask, position = prefix.logits, prefix.cache, prefix.mask, prefix.position
+    rows = logits.shape[0]
+    stop = torch.tensor(stop_ids, device=logits.device)
+    done = torch.zeros(rows, dtype=torch.bool, device=logits.device)
     out = []
-    for _ in range(max_new_tokens):
+    while True:
+        ids = logits.argmax(-1).masked_fill(done, pad_id)  # [B]
+        out.append(ids)
+        done |= torch.isin(ids, stop)
+        if bool(done.all()) or len(out) == max_new_tokens:
+            break
+        position = position + 1
+        if not prefix.full:
+            mask = torch.cat([mask, mask.new_ones(rows, 1)], dim=1)
         logits = llm(
-            **step,
-            attention_mask=None if full else mask,
+            input_ids=ids[:, None],
+            attention_mask=None if prefix.full else mask,
             position_ids=position,
             cache=cache,
             use_cache=True,
             logits_to_keep=1,
         ).logits[:, -1]
-        ids = logits.argmax(-1).masked_fill(done, pad_id)  # [B]
-        out.append(ids)
-        done |= torch.isin(ids, stop)
-        if bool(done.all()):
-            break
-        step = {"input_ids": ids[:, None]}
-        position = position[:, -1:] + 1
-        if not full:
-            mask = torch.cat([mask, mask.new_ones(rows, 1)], dim=1)
     return torch.stack(out, dim=1)
+
+
+@torch.no_grad()
+def continuation_logprobs(llm: nn.Module, prefix: Prefix, continuations: Continuations) -> Tensor:
+    """Log-probabilities of R continuations of the prefix's prompts (each answer choice after its
+    question), reading the prompts from the cache instead of encoding them once per continuation.
+    The cache is copied, never extended.
+
+    -> [R, C] the log-probability of each continuation token given its prompt and the tokens
+    before it (0 at padding).
+    """
+    from transformers import DynamicCache
+
+    tokens, mask, owner = continuations.input_ids, continuations.attention_mask, continuations.question_of
+    cache = DynamicCache(config=llm.config)
+    for index, layer in enumerate(prefix.cache.layers):
+        cache.update(layer.keys.index_select(0, owner), layer.values.index_select(0, owner), index)
+    positions = prefix.position[owner] + 1 + torch.arange(tokens.shape[1], device=tokens.device)
+    full_mask = torch.cat([prefix.mask[owner], mask.long()], dim=1)
+    hidden = llm.get_decoder()(
+        input_ids=tokens, attention_mask=full_mask, position_ids=positions, cache=cache, use_cache=True
+    ).last_hidden_state  # [R, C, d]
+    # token 0 is predicted by the prompt's last position, token j by continuation position j - 1
+    first = F.log_softmax(prefix.logits[owner].float(), dim=-1).gather(1, tokens[:, :1])  # [R, 1]
+    scored = mask[:, 1:].bool()  # [R, C - 1] positions whose next token is a real one
+    later = torch.zeros(scored.shape, dtype=torch.float32, device=tokens.device)
+    if scored.any():
+        logits = llm.get_output_embeddings()(hidden[:, :-1][scored]).float()  # [S, V]
+        later[scored] = F.log_softmax(logits, dim=-1).gather(1, tokens[:, 1:][scored][:, None]).squeeze(1)
+    return torch.cat([first, later], dim=1) * mask.float()

@@ -19,9 +19,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import torch
-import torch.nn.functional as F
-
 from dygenc.data.batch import Batch, Collator
 from dygenc.data.datamodule import batches
 from dygenc.data.embeddings import Embedder, LabelTable
@@ -32,6 +29,7 @@ from dygenc.grounding import Grounder, episode_labels
 from dygenc.io import atomic_dir, atomic_file, write_json
 from dygenc.model.checkpoint import load_model
 from dygenc.model.dygenc import DyGEnc
+from dygenc.model.llm import Prefix
 from dygenc.params import EvaluateParams, Params
 from dygenc.precision import inference_autocast
 from dygenc.retrieval import RetrievalStats, retrieve
@@ -52,21 +50,17 @@ def main(args: argparse.Namespace, params: Params) -> None:
     run(params, args.model, args.shards, args.embeddings, args.out, args.metrics, args.plots, args.summary)
 
 
-def choice_scores(model: DyGEnc, batch: Batch, soft: torch.Tensor | None) -> list[int | None]:
+def choice_scores(model: DyGEnc, batch: Batch, prefix: Prefix) -> list[int | None]:
     """STAR's multiple-choice protocol: each choice's mean log-likelihood per token (the answer and
-    the end-of-turn marker) after the same prompt and soft tokens; per question the index of the
-    best choice (None without choices)."""
-    tokens = batch.choice_tokens
-    if tokens is None:
+    the end-of-turn marker) after the same prompt and soft tokens, read from the prompts' cache;
+    per question the index of the best choice (None without choices)."""
+    if batch.choice_tokens is None:
         return [None] * batch.size
-    logp = F.log_softmax(model(batch, tokens, soft).float(), dim=-1).gather(1, tokens.targets[:, None]).squeeze(1)
-    total = torch.zeros(tokens.rows).index_add_(0, tokens.target_row, logp)
-    length = torch.zeros(tokens.rows).index_add_(0, tokens.target_row, torch.ones_like(logp))
-    per_row = (total / length).tolist()
     best: list[int | None] = [None] * batch.size
     best_score = [float("-inf")] * batch.size
     first: dict[int, int] = {}  # each question's rows are consecutive, its choices in order
-    for row, (question, score) in enumerate(zip(tokens.question_of.tolist(), per_row)):
+    owners = batch.choice_tokens.question_of.tolist()
+    for row, (question, score) in enumerate(zip(owners, model.choice_logprobs(batch, prefix).tolist())):
         first.setdefault(question, row)
         if score > best_score[question]:
             best[question], best_score[question] = row - first[question], score
@@ -90,8 +84,11 @@ def predict(
     for batch in batches(samples, collate, cfg.batch_size):
         with autocast():
             soft = model.soft_tokens(batch)
-            ids = model.generate(batch, cfg.max_new_tokens, prompts.stop_ids, prompts.pad_id, soft, loop)
-            best = choice_scores(model, batch, soft)
+            prefix = model.prefill(batch, soft)
+            best = choice_scores(model, batch, prefix)  # before decoding, which extends the prefix's cache
+            ids = model.generate(
+                batch, cfg.max_new_tokens, prompts.stop_ids, prompts.pad_id, soft, loop, prefix if loop else None
+            )
         lengths = [next((i for i, t in enumerate(row) if t in prompts.stop_ids), len(row)) for row in ids.tolist()]
         for record, prediction, n, choice in zip(batch.records, prompts.decode(ids), lengths, best):
             mc = record["choices"][choice] if choice is not None else None
@@ -186,6 +183,7 @@ def run(
     }
     predictions: dict[str, list[dict]] = {}
     for split in evaluated:
+        split_start = time.perf_counter()
         samples = list(itertools.islice(QuestionStream(f"{shards.rstrip('/')}/{split}"), cfg.limit_questions))
         log(f"evaluate: {len(samples)} {split} questions ({model.config.variant})")
         stats = RetrievalStats()
@@ -246,6 +244,8 @@ def run(
                 [r["prediction"] for r in records], [r["answer"] or "" for r in records], cfg.bertscore_model
             )
         predictions[split] = [{**r, "split": split} for r in records]
+        result[split]["seconds"] = round(time.perf_counter() - split_start, 1)
+        log(f"evaluate: {split} took {result[split]['seconds']:.0f} s")
 
     with atomic_dir(out) as tmp:
         with open(tmp / "predictions.jsonl", "w", encoding="utf-8") as handle:
