@@ -180,6 +180,7 @@ stages:
       - runtime.attn_implementation
       - runtime.merge_lora
       - runtime.greedy_loop
+      - runtime.draft_answers
       - runtime.max_graphs
       - mlflow.tracking_uri
     outs:
@@ -247,6 +248,7 @@ stages:
       - runtime.attn_implementation
       - runtime.merge_lora
       - runtime.greedy_loop
+      - runtime.draft_answers
       - runtime.max_graphs
       - mlflow.tracking_uri
     outs:

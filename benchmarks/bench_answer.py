@@ -1,7 +1,7 @@
 """Benchmark of answering: latency per question at batch 1 (p50 / p95) and batched throughput,
 through the Python API and through the served model, for the reference decoding path (the adapter
 beside the LLM, Hugging Face ``generate``) and the fast one (LoRA merged at load, a plain greedy
-loop over the KV cache), all in one run so that their ratios hold on a shared, noisy machine.
+loop over the KV cache that verifies drafts from the episode's labels), all in one run so that their ratios hold on a shared, noisy machine.
 
 It answers questions of a split of the shards with a trained model folder (default
 ``artifacts/model``, written by ``make demo``), through the same path as ``dygenc answer`` (label
@@ -42,13 +42,14 @@ from dygenc.io import write_json
 from dygenc.params import load_params
 from dygenc.registry import save_pyfunc
 
-# (name, merge_lora, greedy_loop, attention): the reference, each lever alone, and the fast path
+# (name, merge_lora, greedy_loop, draft_answers, attention): the reference, each lever alone, and the fast path
 PATHS = [
-    ("reference", False, False, "eager"),
-    ("merged LoRA", True, False, "eager"),
-    ("greedy loop", False, True, "eager"),
-    ("merged + loop", True, True, "eager"),
-    ("merged + loop, sdpa", True, True, "sdpa"),
+    ("reference", False, False, False, "eager"),
+    ("merged LoRA", True, False, False, "eager"),
+    ("greedy loop", False, True, False, "eager"),
+    ("merged + loop", True, True, False, "eager"),
+    ("merged + loop + drafts", True, True, True, "eager"),
+    ("merged + loop + drafts, sdpa", True, True, True, "sdpa"),
 ]
 
 
@@ -151,8 +152,10 @@ def main() -> None:
     rows, reference = [], None
     for threads in args.threads:
         torch.set_num_threads(threads)
-        for name, merge, loop, attention in PATHS:
-            settings = dataclasses.replace(base, merge_lora=merge, greedy_loop=loop, attn_implementation=attention)
+        for name, merge, loop, drafts, attention in PATHS:
+            settings = dataclasses.replace(
+                base, merge_lora=merge, greedy_loop=loop, draft_answers=drafts, attn_implementation=attention
+            )
             answer = functools.partial(Answerer(args.model, settings).answer, retrieval=False)
             if reference is None:  # fill the embedding cache first: every path then reads the same vectors
                 for episode, question in pairs:
@@ -164,11 +167,13 @@ def main() -> None:
                 {"via": "api", "path": name, "threads": threads, **figures, "same_answers": answers == reference}
             )
     torch.set_num_threads(args.threads[0])
-    fast = dataclasses.replace(base, merge_lora=True, greedy_loop=True)
-    reference_settings = dataclasses.replace(base, merge_lora=False, greedy_loop=False, attn_implementation="eager")
+    fast = dataclasses.replace(base, merge_lora=True, greedy_loop=True, draft_answers=True)
+    reference_settings = dataclasses.replace(
+        base, merge_lora=False, greedy_loop=False, draft_answers=False, attn_implementation="eager"
+    )
     for name, settings, workers in [
         ("reference", reference_settings, 1),
-        *[("merged + loop (params.yaml)", fast, w) for w in args.serve_workers],
+        *[("merged + loop + drafts (params.yaml)", fast, w) for w in args.serve_workers],
     ]:
         figures, answers = served(args.model, args.params, settings, workers, pairs, args.batch)
         print(f"serve {name}, {workers} workers: p50 {figures['latency_p50_ms']:.0f} ms", flush=True)
@@ -186,11 +191,11 @@ def main() -> None:
         "rows": rows,
     }
     print(
-        f"{'via':<6} {'path':<28} {'thr/w':>5} {'p50 ms':>7} {'p95 ms':>7} {'q/s b1':>7} {'q/s bat':>8} {'x p50':>6} same"
+        f"{'via':<6} {'path':<38} {'thr/w':>5} {'p50 ms':>7} {'p95 ms':>7} {'q/s b1':>7} {'q/s bat':>8} {'x p50':>6} same"
     )
     for r in rows:
         print(
-            f"{r['via']:<6} {r['path']:<28} {r.get('threads', r.get('workers')):>5} {r['latency_p50_ms']:>7.0f} "
+            f"{r['via']:<6} {r['path']:<38} {r.get('threads', r.get('workers')):>5} {r['latency_p50_ms']:>7.0f} "
             f"{r['latency_p95_ms']:>7.0f} {r['batch1_questions_per_s']:>7.2f} {r['batched_questions_per_s']:>8.2f} "
             f"{r['p50_speedup']:>6.2f} {r['same_answers']}"
         )

@@ -193,7 +193,7 @@ TINY_MODEL = {
     "model.qformer.ffn_mult": 2,
     "model.qformer.question_aware": True,
     "runtime.precision": "32-true",
-    "train.limit_train_batches": 1.0,  # the demo's eighth of an epoch is less than one batch of tiny data
+    "train.limit_train_batches": 1.0,  # the demo's quarter of an epoch is less than one batch of tiny data
 }
 
 

@@ -1,8 +1,8 @@
 import pytest
 
 from dygenc.data.embeddings import Embedder
-from dygenc.data.graphs import Frame, Graph
-from dygenc.grounding import Grounder, episode_labels, object_slots
+from dygenc.data.graphs import Frame, Graph, episode_labels
+from dygenc.grounding import Grounder, object_slots
 from dygenc.params import GroundingParams
 
 

@@ -5,6 +5,7 @@ import pytest
 import torch
 from conftest import TINY_MODEL, SampleData, project_params, save_tiny_llm
 
+from dygenc.data.graphs import episode_labels
 from dygenc.data.prompts import PromptBuilder
 from dygenc.errors import DataError, ParamsError
 from dygenc.model.checkpoint import assert_same_architecture, build_model, load_model, save_model
@@ -379,6 +380,22 @@ def test_merged_greedy_loop_answers_token_for_token_as_generate(data, tmp_path, 
         assert torch.equal(fast.generate(batch, 8, stops, prompts.pad_id), want), attention
         assert torch.equal(fast.generate(single, 8, stops, prompts.pad_id), want_single), attention
     assert torch.equal(reference.generate(batch, 8, stops, prompts.pad_id), want)  # the loop over the adapter
+    # drafted decoding gives the same tokens: a row's own answer (accepted whole), a draft that agrees
+    # for one token and then diverges (rejected midway: its cache entries masked out), no draft at all
+    answers = [row[: next((i for i, t in enumerate(row) if t in stops), len(row) - 1) + 1] for row in want.tolist()]
+    diverging = [a[:2] + [(a[2] + 1) if len(a) > 2 else 0] + a[3:] for a in answers]
+    for drafts in ([[a] for a in answers], [[d] for d in diverging], [[d, a] for d, a in zip(diverging, answers)]):
+        drafted = dataclasses.replace(batch, answer_drafts=drafts)
+        assert torch.equal(fast.generate(drafted, 8, stops, prompts.pad_id), want)
+    own = want_single[0].tolist()
+    own = own[: next((i for i, t in enumerate(own) if t in stops), len(own) - 1) + 1]
+    calls = []
+    hook = fast._base.get_decoder().register_forward_hook(lambda *args: calls.append(1))
+    assert torch.equal(
+        fast.generate(dataclasses.replace(single, answer_drafts=[[own]]), 8, stops, prompts.pad_id), want_single
+    )
+    hook.remove()
+    assert len(calls) == min(2, len(own))  # the prompt, then one forward that verifies the whole drafted answer
 
 
 @pytest.mark.parametrize("attention", ["eager", "sdpa"])
@@ -391,7 +408,10 @@ def test_choice_scores_from_the_prompt_cache_equal_a_forward_of_prompt_and_choic
     model.llm.set_attn_implementation(attention)
     model.eval()
     samples = [s for s in data.questions("train", 12) if s.question.choices][:5]
-    batch = data.batch(samples, model.config, prompts, layouts=("prompt", "choices"))
+    batch = data.batch(samples, model.config, prompts, layouts=("prompt", "choices", "drafts"))
+    first = samples[0]  # drafts: the episode's labels and the question's choices, as they would be generated
+    for text in [episode_labels(first.frames)[0], first.question.choices[0]]:
+        assert prompts.plain(text) + prompts.turn_end_ids[:1] in batch.answer_drafts[0], text
     assert not batch.prompt_tokens.attention_mask.all()  # left-padded prompts
     choices = batch.choice_tokens
     assert not choices.attention_mask.all()  # choices of several lengths
@@ -413,3 +433,14 @@ def test_choice_scores_from_the_prompt_cache_equal_a_forward_of_prompt_and_choic
     count = torch.zeros(tokens.rows).index_add_(0, tokens.target_row, torch.ones_like(logp))
     torch.testing.assert_close(cached, total / count, rtol=1e-5, atol=1e-5)
     assert cached.shape == (choices.input_ids.shape[0],) and len(set(cached.tolist())) > 1
+
+
+def test_draft_continues_the_longest_matching_tail_of_a_candidate():
+    from dygenc.model.llm import draft
+
+    candidates = [[5, 6, 7, 2], [1, 5, 9, 2]]
+    assert draft([5], candidates, limit=8) == [6, 7, 2]  # the first candidate holding the tail
+    assert draft([1, 5], candidates, limit=8) == [9, 2]  # a longer tail wins
+    assert draft([3, 7], candidates, limit=8) == [2]
+    assert draft([5], candidates, limit=1) == [6]
+    assert draft([4], candidates, limit=8) == [] and draft([2], candidates, limit=8) == []

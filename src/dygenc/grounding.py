@@ -20,7 +20,6 @@ from dygenc.data.embeddings import Embedder
 from dygenc.data.graphs import Frame, normalize_answer
 from dygenc.params import GroundingParams
 
-PERSON = "person"  # the subject of every question, never its answer
 MAX_SLOT_WORDS = 4  # the longest run of final words tried as the answer's object
 
 
@@ -30,11 +29,6 @@ def object_slots(answer: str) -> list[tuple[str, str]]:
     ("The box.", "took box", "Took the box.")."""
     words = answer.strip().rstrip(".!?,;: ").split()
     return [(" ".join(words[:i]), " ".join(words[i:])) for i in range(max(0, len(words) - MAX_SLOT_WORDS), len(words))]
-
-
-def episode_labels(frames: Sequence[Frame]) -> list[str]:
-    """The distinct node labels of a graph sequence but the person, in order of first appearance."""
-    return list(dict.fromkeys(label for f in frames for label in f.graph.nodes if label != PERSON))
 
 
 @dataclass

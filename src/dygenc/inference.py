@@ -11,11 +11,11 @@ import torch
 from dygenc.data.batch import Collator
 from dygenc.data.embeddings import Embedder, LabelTable, laplacian_pe
 from dygenc.data.episodes import parse_episode
-from dygenc.data.graphs import DropCounts, Question, assemble_episode
+from dygenc.data.graphs import DropCounts, Question, assemble_episode, episode_labels
 from dygenc.data.prompts import PromptBuilder
 from dygenc.data.shards import expand_questions
 from dygenc.errors import DataError
-from dygenc.grounding import Grounder, episode_labels
+from dygenc.grounding import Grounder
 from dygenc.model.checkpoint import load_model
 from dygenc.params import GroundingParams, Params, RetrievalParams
 from dygenc.precision import inference_autocast
@@ -35,6 +35,7 @@ class AnswerSettings:
     precision: str
     merge_lora: bool
     greedy_loop: bool
+    draft_answers: bool
 
     @classmethod
     def from_params(cls, params: Params) -> AnswerSettings:
@@ -48,6 +49,7 @@ class AnswerSettings:
             r.precision,
             r.merge_lora,
             r.greedy_loop,
+            r.draft_answers,
         )
 
 
@@ -68,6 +70,7 @@ class Answerer:
         self.prompts = PromptBuilder(tokenizer, self.model.config.system_prompt)
         self.lap_pe_k = int(self.config["lap_pe_k"])
         self.embedder = Embedder(self.config["text_encoder"], self.config["text_encoder_dtype"])
+        self.embedder.load_encoder()  # seconds: paid at load, never by the first new label or answer
         self.autocast = inference_autocast(self.model, settings.precision)
         self.grounder = Grounder(self.embedder, settings.grounding)
 
@@ -108,7 +111,10 @@ class Answerer:
         samples = list(expand_questions(prepared, pe))
         if self.settings.retrieval.enabled if retrieval is None else retrieval:
             samples = [retrieve(s, table, self.settings.retrieval) for s in samples]
-        batch = Collator(table, self.model.config, cap, self.prompts, ("prompt",))(samples)
+        drafts = self.settings.greedy_loop and self.settings.draft_answers
+        batch = Collator(table, self.model.config, cap, self.prompts, ("prompt", "drafts") if drafts else ("prompt",))(
+            samples
+        )
         with self.autocast():
             ids = self.model.generate(
                 batch,

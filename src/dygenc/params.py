@@ -120,6 +120,7 @@ class RuntimeParams:
     gradient_checkpointing: bool  # train: the LLM recomputes its activations in backward
     merge_lora: bool  # answering / evaluation load the LLM with the LoRA adapter folded into its weights
     greedy_loop: bool  # greedy decoding by a plain loop over the KV cache (false: Hugging Face generate)
+    draft_answers: bool  # the greedy loop verifies the episode's labels and the choices as drafts (same tokens)
 
     CHOICES: ClassVar[dict[str, str]] = {
         "precision": "dygenc.precision:PRECISIONS",

@@ -88,7 +88,8 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
 
         settings = load_json(context.artifacts["answering"])
         settings["retrieval"] = RetrievalParams(**settings["retrieval"])
-        for key in ("merge_lora", "greedy_loop"):  # a version registered before these settings decodes as then
+        # a version registered before these settings decodes as then
+        for key in ("merge_lora", "greedy_loop", "draft_answers"):
             settings.setdefault(key, False)
         # a model registered before grounding existed answers as it was evaluated: ungrounded
         settings["grounding"] = GroundingParams(**settings.get("grounding", {"enabled": False, "min_similarity": 1.0}))

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from dygenc.data.embeddings import LabelTable
-from dygenc.data.graphs import textualize
+from dygenc.data.graphs import episode_labels, textualize
 from dygenc.data.prompts import Continuations, EncodedPrompt, PromptBuilder, TokenBatch
 from dygenc.data.shards import QuestionSample
 from dygenc.errors import DataError
@@ -65,6 +65,7 @@ class Batch:
     answer_tokens: TokenBatch | None = None  # prompt + answer, right-padded: the loss
     prompt_tokens: TokenBatch | None = None  # prompt alone, left-padded: generation
     choice_tokens: Continuations | None = None  # each choice after its prompt: multiple-choice scoring
+    answer_drafts: list[list[list[int]]] | None = None  # per question, what its answer may copy: decoding drafts
     records: list[dict] = field(default_factory=list)
 
     @property
@@ -88,7 +89,8 @@ class Collator:
 
     ``model`` decides the graph part (graphs to encode, graphs as text, or none) and the number of
     soft tokens; ``prompts`` (absent for stage 1, which trains the graph path alone) builds the token
-    ``layouts`` asked for: ``answer``, ``prompt``, ``choices``. ``count_text_tokens`` adds each
+    ``layouts`` asked for: ``answer``, ``prompt``, ``choices``, and ``drafts`` (the episode's labels
+    and the question's choices as decoding drafts). ``count_text_tokens`` adds each
     question's full-text token count to its record (compression), which costs a tokenization of
     ~1,000 tokens a question. With ``model.subgraph_text`` each question's PCST subgraph of its episode
     follows its soft tokens as text (its tokens count as graph tokens). ``flip_pe_signs`` (training) flips each graph's Laplacian eigenvectors
@@ -98,7 +100,7 @@ class Collator:
     refused here, naming the question, rather than running out of memory later.
     """
 
-    LAYOUTS = ("answer", "prompt", "choices")
+    LAYOUTS = ("answer", "prompt", "choices", "drafts")
 
     def __init__(
         self,
@@ -115,8 +117,8 @@ class Collator:
         unknown = set(layouts) - set(self.LAYOUTS)
         if unknown or (layouts and prompts is None):
             raise ValueError(f"layouts {sorted(unknown) or layouts} need a PromptBuilder and one of {self.LAYOUTS}")
-        if "choices" in layouts and "prompt" not in layouts:
-            raise ValueError("the choices layout continues the prompt layout: ask for both")
+        if {"choices", "drafts"} & set(layouts) and "prompt" not in layouts:
+            raise ValueError("the choices and drafts layouts continue the prompt layout: ask for it too")
         self.table = table
         self.model = model
         self.max_graphs = max_graphs
@@ -235,6 +237,10 @@ class Collator:
             if choices:
                 owners, texts = zip(*choices)
                 batch.choice_tokens = self.prompts.continuations(list(texts), list(owners))
+        if "drafts" in self.layouts:
+            batch.answer_drafts = [
+                self.prompts.drafts([*episode_labels(s.frames), *s.question.choices]) for s in samples
+            ]
 
     def _record(self, sample: QuestionSample, note: str | None) -> dict:
         q = sample.question

@@ -131,6 +131,10 @@ class Embedder:
             self._encoder = TextEncoder(self.encoder_name, self.batch_size, self.dtype)
         return self._encoder
 
+    def load_encoder(self) -> TextEncoder:
+        """Loads the encoder now rather than at the first text the cache lacks."""
+        return self.encoder
+
     def embed(self, texts: Sequence[str]) -> np.ndarray:
         """[len(texts), dim] float32, one row per input string (repeats allowed)."""
         unique = list(dict.fromkeys(texts))

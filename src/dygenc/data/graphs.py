@@ -89,6 +89,14 @@ class Frame:
     graph: Graph
 
 
+PERSON = "person"  # the subject of every question: never its answer, never renamed
+
+
+def episode_labels(frames: Sequence[Frame]) -> list[str]:
+    """The distinct node labels of a graph sequence but the person, in order of first appearance."""
+    return list(dict.fromkeys(label for f in frames for label in f.graph.nodes if label != PERSON))
+
+
 @dataclass
 class Question:
     """A question about an episode, answered from the frames named by ``frame_ids``.

@@ -131,6 +131,12 @@ class PromptBuilder:
     def answer_ids(self, answer: str) -> list[int]:
         return self.plain(answer) + self.turn_end_ids
 
+    def drafts(self, texts: list[str]) -> list[list[int]]:
+        """Token sequences an answer may copy (labels, choices), each as it would be generated: at
+        the answer's start and after a space, followed by the end-of-turn marker."""
+        end = (self.turn_end_ids or [self.tokenizer.eos_token_id])[:1]
+        return [self.plain(form) + end for text in dict.fromkeys(texts) for form in (text, f" {text}")]
+
     def continuations(self, answers: list[str], question_of: list[int]) -> Continuations:
         """Each answer (with the end-of-turn marker, as trained) as the continuation of the prompt of
         question ``question_of[r]``."""

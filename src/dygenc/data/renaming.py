@@ -17,10 +17,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from dygenc.data.graphs import Frame, Graph
+from dygenc.data.graphs import Frame, Graph, episode_labels
 from dygenc.data.shards import QuestionSample
 
-PERSON = "person"  # the subject of every question keeps its name
 _WORD = re.compile(r"[a-z]+")
 
 
@@ -82,7 +81,7 @@ class LabelRenamer:
         out = []
         for sample in samples:
             if sample.episode_id not in mappings:
-                labels = list(dict.fromkeys(n for f in sample.frames for n in f.graph.nodes if n != PERSON))
+                labels = episode_labels(sample.frames)
                 renamed = np.random.random() < self.probability and len(labels) <= len(self.words)
                 picks = np.random.choice(len(self.words), len(labels), replace=False) if renamed else []
                 mappings[sample.episode_id] = {label: self.words[i] for label, i in zip(labels, picks)}

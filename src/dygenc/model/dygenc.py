@@ -190,11 +190,13 @@ class DyGEnc(nn.Module):
     ) -> Tensor:
         """Greedy answers: generated token ids [B, <= max_new_tokens] for ``batch.prompt_tokens``, each
         row ending at its first stop token and ``pad_id`` after it. ``loop`` decodes with
-        :func:`greedy_decode` (one forward per token over the KV cache), from ``prefix`` when the
-        prompts were already run (which it extends); ``loop=False`` with Hugging Face ``generate``,
+        :func:`greedy_decode` (one forward per token over the KV cache, or several tokens per forward
+        with ``batch.answer_drafts``), from ``prefix`` when the prompts were already run (which it
+        extends); ``loop=False`` with Hugging Face ``generate``,
         the reference it matches token for token, which runs the prompts itself."""
         if loop:
-            return greedy_decode(self._base, prefix or self.prefill(batch, soft), max_new_tokens, stop_ids, pad_id)
+            prefix = prefix or self.prefill(batch, soft)
+            return greedy_decode(self._base, prefix, max_new_tokens, stop_ids, pad_id, batch.answer_drafts)
         tokens = batch.prompt_tokens
         return self.llm.generate(
             inputs_embeds=self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft),

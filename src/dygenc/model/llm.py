@@ -158,49 +158,102 @@ def prefill(llm: nn.Module, embeds: Tensor, attention_mask: Tensor) -> Prefix:
     position = (mask.cumsum(-1) - 1).masked_fill(mask == 0, 0)
     full = bool(mask.all())
     cache = DynamicCache(config=llm.config)
-    logits = llm(
-        inputs_embeds=embeds,
-        attention_mask=None if full else mask,
-        position_ids=position,
-        cache=cache,
-        use_cache=True,
-        logits_to_keep=1,
-    ).logits[:, -1]
+    hidden = llm.get_decoder()(
+        inputs_embeds=embeds, attention_mask=None if full else mask, position_ids=position, cache=cache, use_cache=True
+    ).last_hidden_state
+    # the last position as a 2-D [B, d] view: a bf16 linear over the strided 3-D slice that
+    # logits_to_keep=1 takes runs ~300x slower on the CPU (5 s instead of 17 ms at B = 32)
+    logits = llm.get_output_embeddings()(hidden[:, -1])
     return Prefix(logits, cache, mask, position[:, -1:], full)
 
 
+def draft(generated: list[int], candidates: list[list[int]], limit: int, longest: int = 3) -> list[int]:
+    """Prompt-lookup drafting: the tokens that follow the longest tail (at most ``longest`` tokens) of
+    ``generated`` inside one of the ``candidates`` (token sequences the answer is likely to copy),
+    up to that candidate's end and at most ``limit`` of them; none without a match."""
+    for n in range(min(longest, len(generated)), 0, -1):
+        tail = generated[-n:]
+        for candidate in candidates:
+            for start in range(len(candidate) - n):
+                if candidate[start : start + n] == tail:
+                    return candidate[start + n : start + n + limit]
+    return []
+
+
 @torch.no_grad()
-def greedy_decode(llm: nn.Module, prefix: Prefix, max_new_tokens: int, stop_ids: list[int], pad_id: int) -> Tensor:
+def greedy_decode(
+    llm: nn.Module,
+    prefix: Prefix,
+    max_new_tokens: int,
+    stop_ids: list[int],
+    pad_id: int,
+    drafts: list[list[list[int]]] | None = None,
+) -> Tensor:
     """What ``llm.generate(inputs_embeds=..., do_sample=False)`` returns, without its per-token
-    machinery (logits processors, stopping criteria objects, input preparation): a 135M model with 30
-    layers spends its time on Python and kernel launches per token, not on arithmetic.
+    machinery (logits processors, stopping criteria objects, input preparation).
+
+    ``drafts`` (per row, token sequences the answer may copy: the episode's labels, the question's
+    choices) make each forward verify several tokens: a row's last token is fed with the
+    continuation :func:`draft` proposes, and the greedy tokens are accepted for as long as the
+    draft agrees with them. The answer is the same token for token (a rejected draft's cache
+    entries are masked out); at batch 1 on a CPU a forward costs about the same for one token or
+    five (reading the weights is the cost), so an answer the labels spell out takes one forward
+    after the prompt instead of one per token.
 
     -> ids [B, <= max_new_tokens], a finished row continued with ``pad_id``. Extends
     ``prefix.cache`` in place: score choices from the prefix first.
     """
-    logits, cache, mask, position = prefix.logits, prefix.cache, prefix.mask, prefix.position
-    rows = logits.shape[0]
-    stop = torch.tensor(stop_ids, device=logits.device)
-    done = torch.zeros(rows, dtype=torch.bool, device=logits.device)
-    out = []
+    cache, mask = prefix.cache, prefix.mask
+    rows, device = prefix.logits.shape[0], prefix.logits.device
+    stop = set(stop_ids)
+    masked = not prefix.full  # no padding and no rejected draft yet: no mask at all, as generate
+    position = prefix.position[:, 0].tolist()  # of each row's last token in the cache
+    out: list[list[int]] = [[] for _ in range(rows)]
+    done = [False] * rows
+    accepted = [[t] for t in prefix.logits.argmax(-1).tolist()]
     while True:
-        ids = logits.argmax(-1).masked_fill(done, pad_id)  # [B]
-        out.append(ids)
-        done |= torch.isin(ids, stop)
-        if bool(done.all()) or len(out) == max_new_tokens:
+        for row, tokens in enumerate(accepted):
+            for token in tokens if not done[row] else ():
+                out[row].append(token)
+                if token in stop or len(out[row]) == max_new_tokens:
+                    done[row] = True
+                    break
+        if all(done):
             break
-        position = position + 1
-        if not prefix.full:
-            mask = torch.cat([mask, mask.new_ones(rows, 1)], dim=1)
-        logits = llm(
-            input_ids=ids[:, None],
-            attention_mask=None if prefix.full else mask,
-            position_ids=position,
+        # a finished row goes on with pad_id (ignored), as generate's rows do
+        feeds = [
+            [pad_id]
+            if done[row]
+            else [out[row][-1], *draft(out[row], drafts[row], max_new_tokens - len(out[row]) - 1)]
+            if drafts is not None
+            else [pad_id if done[row] else out[row][-1]]
+            for row in range(rows)
+        ]
+        width = max(len(f) for f in feeds)
+        ids = torch.tensor([f + [pad_id] * (width - len(f)) for f in feeds], device=device)
+        positions = torch.tensor([[position[row] + 1 + k for k in range(width)] for row in range(rows)], device=device)
+        fed = torch.tensor([[1] * len(f) + [0] * (width - len(f)) for f in feeds], device=device)
+        mask = torch.cat([mask, fed], dim=1)
+        masked = masked or not bool(fed.all())
+        hidden = llm.get_decoder()(
+            input_ids=ids,
+            attention_mask=mask if masked else None,
+            position_ids=positions,
             cache=cache,
             use_cache=True,
-            logits_to_keep=1,
-        ).logits[:, -1]
-    return torch.stack(out, dim=1)
+        ).last_hidden_state  # [B, width, d]
+        greedy = llm.get_output_embeddings()(hidden.flatten(0, 1)).argmax(-1).view(rows, width).tolist()
+        for row, feed in enumerate(feeds):
+            agree = 0  # draft tokens the model itself would have produced
+            while agree + 1 < len(feed) and feed[agree + 1] == greedy[row][agree]:
+                agree += 1
+            accepted[row] = greedy[row][: agree + 1]
+            position[row] += agree + 1
+            if agree + 1 < len(feed):  # the rejected draft's entries stay in the cache, masked out
+                mask[row, mask.shape[1] - width + agree + 1 :] = 0
+                masked = True
+    width = max(len(o) for o in out)
+    return torch.tensor([o + [pad_id] * (width - len(o)) for o in out], device=device)
 
 
 @torch.no_grad()

@@ -22,10 +22,11 @@ from pathlib import Path
 from dygenc.data.batch import Batch, Collator
 from dygenc.data.datamodule import batches
 from dygenc.data.embeddings import Embedder, LabelTable
+from dygenc.data.graphs import episode_labels
 from dygenc.data.prompts import PromptBuilder
 from dygenc.data.shards import QuestionSample, QuestionStream, split_dirs
 from dygenc.evaluation.metrics import METRICS, mark, metric_means, tables, text_metrics
-from dygenc.grounding import Grounder, episode_labels
+from dygenc.grounding import Grounder
 from dygenc.io import atomic_dir, atomic_file, write_json
 from dygenc.model.checkpoint import load_model
 from dygenc.model.dygenc import DyGEnc
@@ -164,7 +165,10 @@ def run(
     autocast = inference_autocast(model, runtime.precision)
     table = LabelTable.load(embeddings)
     prompts = PromptBuilder(tokenizer, model.config.system_prompt)
-    collate = Collator(table, model.config, runtime.max_graphs, prompts, ("prompt", "choices"), count_text_tokens=True)
+    layouts = (
+        ("prompt", "choices", "drafts") if runtime.greedy_loop and runtime.draft_answers else ("prompt", "choices")
+    )
+    collate = Collator(table, model.config, runtime.max_graphs, prompts, layouts, count_text_tokens=True)
     grounder = Grounder(Embedder(config["text_encoder"], config["text_encoder_dtype"]), params.grounding)
     reads_graphs = model.graph_path is not None or model.config.graph_text_in_prompt
     reported = cfg.splits[0]
