@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -80,9 +81,19 @@ def answer_records(answerer, model_input: Any, retrieval: bool | None = None, ex
 
 
 class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
-    """Episode + question -> answer, embedding labels never seen in training on the fly."""
+    """Episode + question -> answer, embedding labels never seen in training on the fly.
+
+    The model is loaded and run on one thread of its own. The scoring server calls ``predict`` from
+    a pool of threads, and each thread that runs torch keeps its own team of OpenMP threads spinning:
+    on 2 cores, answering from another thread than the one that had run the model took ~1.8x as long.
+    """
 
     def load_context(self, context) -> None:
+        self._torch_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dygenc-model")
+        self.answerer = self._torch_thread.submit(self._load, context).result()
+
+    @staticmethod
+    def _load(context):
         from dygenc.inference import Answerer, AnswerSettings
         from dygenc.params import GroundingParams, RetrievalParams
 
@@ -93,12 +104,14 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
             settings.setdefault(key, False)
         # a model registered before grounding existed answers as it was evaluated: ungrounded
         settings["grounding"] = GroundingParams(**settings.get("grounding", {"enabled": False, "min_similarity": 1.0}))
-        self.answerer = Answerer(context.artifacts["model"], AnswerSettings(**settings))
+        return Answerer(context.artifacts["model"], AnswerSettings(**settings))
 
     def predict(self, context, model_input: Any, params: dict | None = None) -> list[dict]:
+        params = params or {}
         try:
-            params = params or {}
-            return answer_records(self.answerer, model_input, params.get("retrieval"), bool(params.get("explain")))
+            return self._torch_thread.submit(
+                answer_records, self.answerer, model_input, params.get("retrieval"), bool(params.get("explain"))
+            ).result()
         except DataError as err:  # the scoring server turns this into a 400 response and keeps serving
             raise MlflowException(str(err), INVALID_PARAMETER_VALUE) from None
 
