@@ -5,6 +5,10 @@ BIN := $(VENV)/bin
 export DVC_NO_ANALYTICS := 1
 export HF_HUB_DISABLE_TELEMETRY := 1
 export TOKENIZERS_PARALLELISM := false
+# llama-cpp-python builds from source. Its native build for a CPU with AVX-512 and AMX (the Intel Xeon
+# of these machines) segfaults on any prompt of more than a few tokens; the portable one (AVX2) works.
+# A CMAKE_ARGS of your own (say, -DGGML_CUDA=on) replaces this.
+export CMAKE_ARGS ?= -DGGML_NATIVE=OFF
 
 .PHONY: demo test install install-dev wordnet sample repro ui clean
 
