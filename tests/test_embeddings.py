@@ -78,3 +78,15 @@ def test_laplacian_pe_shape_padding_and_orthogonality():
     assert np.abs(small[:, :2]).sum() > 0 and not small[:, 2:].any()  # zero-padded beyond n - 1
     assert not laplacian_pe(chain(1), 4).any()
     assert not laplacian_pe(Graph(("a", "b"), ()), 4).any()  # no edges: nothing to encode
+
+
+def test_laplacian_pe_is_the_same_on_every_call_whatever_the_random_state():
+    import torch
+
+    graph = Graph(tuple("abcdef"), ((0, 1, "r"), (1, 2, "r"), (2, 3, "r"), (1, 4, "r"), (4, 5, "r")))
+    first = laplacian_pe(graph, 4)
+    for seed in range(8):  # PyG flips each eigenvector's sign at random
+        torch.manual_seed(seed)
+        assert np.array_equal(laplacian_pe(graph, 4), first)
+    largest = first[np.abs(first).argmax(axis=0), np.arange(4)]
+    assert (largest > 0).all()

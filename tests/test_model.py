@@ -6,7 +6,7 @@ import torch
 from conftest import TINY_MODEL, SampleData, project_params, save_tiny_llm
 
 from dygenc.data.graphs import episode_labels
-from dygenc.data.prompts import PromptBuilder
+from dygenc.data.prompts import AnswerDrafts, PromptBuilder
 from dygenc.errors import DataError, ParamsError
 from dygenc.model.checkpoint import assert_same_architecture, build_model, load_model, save_model
 from dygenc.model.graph_encoder import GraphTransformer
@@ -385,17 +385,18 @@ def test_merged_greedy_loop_answers_token_for_token_as_generate(data, tmp_path, 
     answers = [row[: next((i for i, t in enumerate(row) if t in stops), len(row) - 1) + 1] for row in want.tolist()]
     diverging = [a[:2] + [(a[2] + 1) if len(a) > 2 else 0] + a[3:] for a in answers]
     for drafts in ([[a] for a in answers], [[d] for d in diverging], [[d, a] for d, a in zip(diverging, answers)]):
-        drafted = dataclasses.replace(batch, answer_drafts=drafts)
+        drafted = dataclasses.replace(batch, answer_drafts=[AnswerDrafts(d, d) for d in drafts])
         assert torch.equal(fast.generate(drafted, 8, stops, prompts.pad_id), want)
     own = want_single[0].tolist()
     own = own[: next((i for i, t in enumerate(own) if t in stops), len(own) - 1) + 1]
     calls = []
     hook = fast._base.get_decoder().register_forward_hook(lambda *args: calls.append(1))
     assert torch.equal(
-        fast.generate(dataclasses.replace(single, answer_drafts=[[own]]), 8, stops, prompts.pad_id), want_single
+        fast.generate(dataclasses.replace(single, answer_drafts=[AnswerDrafts([own], [])]), 8, stops, prompts.pad_id),
+        want_single,
     )
     hook.remove()
-    assert len(calls) == min(2, len(own))  # the prompt, then one forward that verifies the whole drafted answer
+    assert len(calls) == 1  # the prompt's forward verified the whole drafted answer
 
 
 @pytest.mark.parametrize("attention", ["eager", "sdpa"])
@@ -411,7 +412,8 @@ def test_choice_scores_from_the_prompt_cache_equal_a_forward_of_prompt_and_choic
     batch = data.batch(samples, model.config, prompts, layouts=("prompt", "choices", "drafts"))
     first = samples[0]  # drafts: the episode's labels and the question's choices, as they would be generated
     for text in [episode_labels(first.frames)[0], first.question.choices[0]]:
-        assert prompts.plain(text) + prompts.turn_end_ids[:1] in batch.answer_drafts[0], text
+        assert prompts.plain(text) + prompts.turn_end_ids[:1] in batch.answer_drafts[0].opening, text
+        assert prompts.plain(f" {text}") + prompts.turn_end_ids[:1] in batch.answer_drafts[0].inner, text
     assert not batch.prompt_tokens.attention_mask.all()  # left-padded prompts
     choices = batch.choice_tokens
     assert not choices.attention_mask.all()  # choices of several lengths
@@ -435,12 +437,29 @@ def test_choice_scores_from_the_prompt_cache_equal_a_forward_of_prompt_and_choic
     assert cached.shape == (choices.input_ids.shape[0],) and len(set(cached.tolist())) > 1
 
 
-def test_draft_continues_the_longest_matching_tail_of_a_candidate():
-    from dygenc.model.llm import draft
+def test_draft_tree_merges_the_continuations_of_the_longest_tail_and_every_candidate_start():
+    from dygenc.model.llm import draft_tree
 
-    candidates = [[5, 6, 7, 2], [1, 5, 9, 2]]
-    assert draft([5], candidates, limit=8) == [6, 7, 2]  # the first candidate holding the tail
-    assert draft([1, 5], candidates, limit=8) == [9, 2]  # a longer tail wins
-    assert draft([3, 7], candidates, limit=8) == [2]
-    assert draft([5], candidates, limit=1) == [6]
-    assert draft([4], candidates, limit=8) == [] and draft([2], candidates, limit=8) == []
+    drafts = AnswerDrafts(opening=[[3, 4, 2]], inner=[[5, 6, 7, 2], [1, 5, 9, 2], [5, 6, 8, 2]])
+    # after [5]: 6 7 2 | 9 2 | (6) 8 2 (the tail's continuations), then the inner starts 5 6 7 2 | 1 5 9 2 | (5 6) 8 2
+    tokens, parents = draft_tree([5], drafts, limit=8, budget=64)
+    assert tokens[:7] == [6, 7, 2, 9, 2, 8, 2] and parents[:7] == [-1, 0, 1, -1, 3, 0, 5]
+    assert len(tokens) == 7 + 4 + 4 + 2
+    tokens, parents = draft_tree([1, 5], drafts, limit=8, budget=64)
+    assert tokens[:2] == [9, 2] and parents[:2] == [-1, 0]  # a longer tail wins
+    assert draft_tree([0], drafts, limit=1, budget=64) == ([5, 1], [-1, -1])  # no tail: the starts, cut at limit
+    assert draft_tree([], drafts, limit=8, budget=64) == ([3, 4, 2], [-1, 0, 1])  # the answer's first word
+    assert draft_tree([3], drafts, limit=8, budget=2) == ([4, 2], [-1, 0])  # within the opening form too
+    assert draft_tree([5], drafts, limit=8, budget=3) == ([6, 7, 2], [-1, 0, 1])
+    assert draft_tree([5], AnswerDrafts([], []), limit=8, budget=64) == ([], [])
+
+
+def test_draft_tree_acceptance_follows_the_greedy_tokens_down_the_trie():
+    from dygenc.model.llm import _accept
+
+    tokens, parents = [6, 7, 2, 9, 2, 8], [-1, 0, 1, -1, 3, 0]
+    # the model's greedy token after each node: after 6 it says 8 (the third branch), after 8 it says 3
+    greedy = [8, 0, 0, 0, 0, 3]
+    assert _accept(tokens, parents, 6, greedy) == ([0, 5], [6, 8, 3])
+    assert _accept(tokens, parents, 9, [0, 0, 0, 2, 4, 0]) == ([3, 4], [9, 2, 4])
+    assert _accept(tokens, parents, 4, greedy) == ([], [4])  # no branch starts with the greedy token

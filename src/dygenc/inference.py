@@ -111,10 +111,8 @@ class Answerer:
         samples = list(expand_questions(prepared, pe))
         if self.settings.retrieval.enabled if retrieval is None else retrieval:
             samples = [retrieve(s, table, self.settings.retrieval) for s in samples]
-        drafts = self.settings.greedy_loop and self.settings.draft_answers
-        batch = Collator(table, self.model.config, cap, self.prompts, ("prompt", "drafts") if drafts else ("prompt",))(
-            samples
-        )
+        layouts = Collator.answering_layouts(self.settings.greedy_loop and self.settings.draft_answers)
+        batch = Collator(table, self.model.config, cap, self.prompts, layouts)(samples)
         with self.autocast():
             ids = self.model.generate(
                 batch,

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from dygenc.data.embeddings import LabelTable
 from dygenc.data.graphs import episode_labels, textualize
-from dygenc.data.prompts import Continuations, EncodedPrompt, PromptBuilder, TokenBatch
+from dygenc.data.prompts import AnswerDrafts, Continuations, EncodedPrompt, PromptBuilder, TokenBatch
 from dygenc.data.shards import QuestionSample
 from dygenc.errors import DataError
 from dygenc.model.config import ModelConfig
@@ -65,7 +65,7 @@ class Batch:
     answer_tokens: TokenBatch | None = None  # prompt + answer, right-padded: the loss
     prompt_tokens: TokenBatch | None = None  # prompt alone, left-padded: generation
     choice_tokens: Continuations | None = None  # each choice after its prompt: multiple-choice scoring
-    answer_drafts: list[list[list[int]]] | None = None  # per question, what its answer may copy: decoding drafts
+    answer_drafts: list[AnswerDrafts] | None = None  # per question, what its answer may copy: decoding drafts
     records: list[dict] = field(default_factory=list)
 
     @property
@@ -101,6 +101,12 @@ class Collator:
     """
 
     LAYOUTS = ("answer", "prompt", "choices", "drafts")
+
+    @staticmethod
+    def answering_layouts(drafts: bool, choices: bool = False) -> tuple[str, ...]:
+        """The layouts of greedy answering: the prompt, with the choices to score and the drafts to
+        verify when asked for."""
+        return ("prompt",) + (("choices",) if choices else ()) + (("drafts",) if drafts else ())
 
     def __init__(
         self,

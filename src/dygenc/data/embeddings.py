@@ -208,7 +208,9 @@ class LabelTable:
 
 def laplacian_pe(graph: Graph, k: int) -> np.ndarray:
     """[num_nodes, k] Laplacian eigenvector PE of the undirected graph, zero-padded when the graph has
-    fewer than k + 1 nodes (PyG's AddLaplacianEigenvectorPE)."""
+    fewer than k + 1 nodes (PyG's AddLaplacianEigenvectorPE). An eigenvector's sign is arbitrary and
+    PyG draws it at random: each is turned so that its largest entry is positive, so that a graph
+    gets the same PE when it is prepared for training and when a robot asks about it."""
     from torch_geometric.data import Data
     from torch_geometric.transforms import AddLaplacianEigenvectorPE
     from torch_geometric.utils import to_undirected
@@ -221,5 +223,7 @@ def laplacian_pe(graph: Graph, k: int) -> np.ndarray:
     edge_index = to_undirected(edge_index, num_nodes=n)
     width = min(k, n - 1)
     data = AddLaplacianEigenvectorPE(width, is_undirected=True)(Data(edge_index=edge_index, num_nodes=n))
-    pe[:, :width] = data.laplacian_eigenvector_pe.numpy()
+    vectors = data.laplacian_eigenvector_pe.numpy()
+    largest = vectors[np.abs(vectors).argmax(axis=0), np.arange(width)]
+    pe[:, :width] = vectors * np.where(largest < 0, -1.0, 1.0)
     return pe

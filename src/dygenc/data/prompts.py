@@ -71,6 +71,16 @@ class Continuations:
         return Continuations(**{name: value.to(device) for name, value in vars(self).items()})
 
 
+@dataclass
+class AnswerDrafts:
+    """Token sequences an answer may copy (an episode's labels, a question's choices), each followed
+    by the end-of-turn marker, as it would be generated: as the answer's first word (``opening``)
+    and after a space inside the answer (``inner``)."""
+
+    opening: list[list[int]]
+    inner: list[list[int]]
+
+
 class PromptBuilder:
     """Tokenizes prompts for one tokenizer (which must already hold the graph special tokens)."""
 
@@ -131,11 +141,11 @@ class PromptBuilder:
     def answer_ids(self, answer: str) -> list[int]:
         return self.plain(answer) + self.turn_end_ids
 
-    def drafts(self, texts: list[str]) -> list[list[int]]:
-        """Token sequences an answer may copy (labels, choices), each as it would be generated: at
-        the answer's start and after a space, followed by the end-of-turn marker."""
+    def drafts(self, texts: list[str]) -> AnswerDrafts:
+        """What an answer may copy (labels, choices) as decoding drafts."""
         end = (self.turn_end_ids or [self.tokenizer.eos_token_id])[:1]
-        return [self.plain(form) + end for text in dict.fromkeys(texts) for form in (text, f" {text}")]
+        unique = list(dict.fromkeys(texts))
+        return AnswerDrafts([self.plain(t) + end for t in unique], [self.plain(f" {t}") + end for t in unique])
 
     def continuations(self, answers: list[str], question_of: list[int]) -> Continuations:
         """Each answer (with the end-of-turn marker, as trained) as the continuation of the prompt of

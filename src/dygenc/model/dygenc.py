@@ -163,11 +163,12 @@ class DyGEnc(nn.Module):
         return self._base.get_output_embeddings()(hidden.flatten(0, 1)[tokens.target_pos])
 
     @torch.no_grad()
-    def prefill(self, batch: Batch, soft: Tensor | None = None) -> Prefix:
-        """``batch.prompt_tokens`` through the LLM once, for :meth:`generate` and :meth:`choice_logprobs`."""
+    def prefill(self, batch: Batch, soft: Tensor | None = None, drafted: bool = False) -> Prefix:
+        """``batch.prompt_tokens`` through the LLM once, for :meth:`generate` and :meth:`choice_logprobs`;
+        ``drafted`` also verifies ``batch.answer_drafts`` in the same forward (for :meth:`generate` alone)."""
         tokens = batch.prompt_tokens
         embeds = self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft)
-        return prefill_llm(self._base, embeds, tokens.attention_mask)
+        return prefill_llm(self._base, embeds, tokens.attention_mask, batch.answer_drafts if drafted else None)
 
     @torch.no_grad()
     def choice_logprobs(self, batch: Batch, prefix: Prefix) -> Tensor:
@@ -195,7 +196,7 @@ class DyGEnc(nn.Module):
         extends); ``loop=False`` with Hugging Face ``generate``,
         the reference it matches token for token, which runs the prompts itself."""
         if loop:
-            prefix = prefix or self.prefill(batch, soft)
+            prefix = prefix or self.prefill(batch, soft, drafted=True)
             return greedy_decode(self._base, prefix, max_new_tokens, stop_ids, pad_id, batch.answer_drafts)
         tokens = batch.prompt_tokens
         return self.llm.generate(

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dygenc.data.prompts import GRAPH_END, GRAPH_START, Continuations
+from dygenc.data.prompts import GRAPH_END, GRAPH_START, AnswerDrafts, Continuations
 from dygenc.errors import ParamsError
 from dygenc.io import atomic_dir, default_cache_dir
 from dygenc.model.config import LoRAConfig
@@ -143,41 +143,175 @@ class Prefix:
 
     logits: Tensor  # [B, V] next-token logits after each prompt
     cache: object  # the prompts' KV cache (a transformers Cache)
-    mask: Tensor  # [B, T] the prompts' attention mask
-    position: Tensor  # [B, 1] position of each prompt's last token
+    mask: Tensor  # [B, K] which cache entries each row attends to
+    position: Tensor  # [B, 1] position of each row's last token in the cache
     full: bool  # no padding: decoding passes no mask at all, as ``generate`` does
+    # drafted prompts (``prefill(..., drafts)``): per row the greedy tokens the prompt's forward already
+    # verified; all but the last are in the cache
+    accepted: list[list[int]] | None = None
+
+
+# tokens of drafts one forward verifies, shared by the batch's rows: at batch 1 on a CPU a forward
+# reads every weight whatever its length, so 32 tokens cost about as much as one (64: a third more)
+DRAFT_TOKENS = 32
 
 
 @torch.no_grad()
-def prefill(llm: nn.Module, embeds: Tensor, attention_mask: Tensor) -> Prefix:
+def prefill(llm: nn.Module, embeds: Tensor, attention_mask: Tensor, drafts: list[AnswerDrafts] | None = None) -> Prefix:
     """embeds: [B, T, d] left-padded prompts; attention_mask: [B, T]. Positions follow ``generate``:
-    the mask's running count."""
+    the mask's running count. ``drafts`` (per row, what an answer may copy) go into
+    the same forward as a trie after the prompt, so that an answer a draft spells is verified by the
+    prompt's own forward (see :func:`greedy_decode`); its prefix cannot score choices."""
     from transformers import DynamicCache
 
     mask = attention_mask.long()
     position = (mask.cumsum(-1) - 1).masked_fill(mask == 0, 0)
     full = bool(mask.all())
     cache = DynamicCache(config=llm.config)
+    rows, length = mask.shape
+    if not drafts or not _trees_supported(llm) or _share(rows) == 0:
+        hidden = llm.get_decoder()(
+            inputs_embeds=embeds,
+            attention_mask=None if full else mask,
+            position_ids=position,
+            cache=cache,
+            use_cache=True,
+        ).last_hidden_state
+        # the last position as a 2-D [B, d] view: a bf16 linear over the strided 3-D slice that
+        # logits_to_keep=1 takes runs ~300x slower on the CPU (5 s instead of 17 ms at B = 32)
+        logits = llm.get_output_embeddings()(hidden[:, -1])
+        return Prefix(logits, cache, mask, position[:, -1:], full)
+
+    trees = [draft_tree([], candidates, DRAFT_TOKENS, _share(rows)) for candidates in drafts]
+    # the prompt is a chain of tokens (each continues the one before); the trie hangs off its last
+    parents = [list(range(-1, length - 1)) + [length + p if p >= 0 else length - 1 for p in tree[1]] for tree in trees]
+    ids, fed = _padded([tree[0] for tree in trees], pad=0, device=mask.device)
+    depth = _depths([tree[1] for tree in trees], ids.shape[1], mask.device)
+    fed = torch.cat([mask, fed], dim=1)
     hidden = llm.get_decoder()(
-        inputs_embeds=embeds, attention_mask=None if full else mask, position_ids=position, cache=cache, use_cache=True
-    ).last_hidden_state
-    # the last position as a 2-D [B, d] view: a bf16 linear over the strided 3-D slice that
-    # logits_to_keep=1 takes runs ~300x slower on the CPU (5 s instead of 17 ms at B = 32)
-    logits = llm.get_output_embeddings()(hidden[:, -1])
-    return Prefix(logits, cache, mask, position[:, -1:], full)
+        inputs_embeds=torch.cat([embeds, llm.get_input_embeddings()(ids).to(embeds.dtype)], dim=1),
+        attention_mask=_attention_mask(llm, _tree_mask(parents, fed)),
+        position_ids=torch.cat([position, position[:, -1:] + depth], dim=1),
+        cache=cache,
+        use_cache=True,
+    ).last_hidden_state  # [B, T + W, d]
+    logits = llm.get_output_embeddings()(hidden[:, length - 1])
+    greedy = llm.get_output_embeddings()(hidden[:, length:].flatten(0, 1)).argmax(-1).view(rows, -1).tolist()
+    accepted, advanced = [], []
+    for row, ((tokens, tree_parents), first) in enumerate(zip(trees, logits.argmax(-1).tolist())):
+        path, spelled = _accept(tokens, tree_parents, first, greedy[row])
+        keep = torch.zeros(fed.shape[1] - length, dtype=torch.long, device=mask.device)
+        keep[path] = 1
+        fed[row, length:] = keep
+        accepted.append(spelled)
+        advanced.append(len(path))
+    position = position[:, -1:] + torch.tensor(advanced, device=mask.device)[:, None]
+    return Prefix(logits, cache, fed, position, False, accepted)
 
 
-def draft(generated: list[int], candidates: list[list[int]], limit: int, longest: int = 3) -> list[int]:
-    """Prompt-lookup drafting: the tokens that follow the longest tail (at most ``longest`` tokens) of
-    ``generated`` inside one of the ``candidates`` (token sequences the answer is likely to copy),
-    up to that candidate's end and at most ``limit`` of them; none without a match."""
+def draft_tree(
+    generated: list[int], drafts: AnswerDrafts, limit: int, budget: int, longest: int = 3
+) -> tuple[list[int], list[int]]:
+    """Prompt-lookup drafting, several drafts at once: what follows the longest tail (at most
+    ``longest`` tokens) of ``generated`` wherever it occurs in the token sequences the answer is
+    likely to copy (labels, choices), then every such sequence from its start, as the answer's first
+    word or, once the answer has begun, after a space (a label after a word none holds: *threw* +
+    *book*). Each draft is cut at ``limit`` tokens; they are merged into one trie of at most
+    ``budget`` nodes.
+
+    -> (tokens, parents): node i holds ``tokens[i]`` and continues node ``parents[i]`` (-1: the
+    last generated token).
+    """
+    candidates = drafts.opening + drafts.inner
+    sequences: list[list[int]] = []
     for n in range(min(longest, len(generated)), 0, -1):
         tail = generated[-n:]
-        for candidate in candidates:
-            for start in range(len(candidate) - n):
-                if candidate[start : start + n] == tail:
-                    return candidate[start + n : start + n + limit]
-    return []
+        sequences = [c[s + n : s + n + limit] for c in candidates for s in range(len(c) - n) if c[s : s + n] == tail]
+        if sequences:
+            break
+    sequences += [c[:limit] for c in (drafts.inner if generated else drafts.opening)]
+    tokens: list[int] = []
+    parents: list[int] = []
+    node_of: dict[tuple[int, int], int] = {}
+    for sequence in sequences:
+        parent = -1
+        for token in sequence:
+            if (parent, token) not in node_of:
+                if len(tokens) == budget:
+                    break
+                node_of[parent, token] = len(tokens)
+                tokens.append(token)
+                parents.append(parent)
+            parent = node_of[parent, token]
+    return tokens, parents
+
+
+def _accept(tokens: list[int], parents: list[int], first: int, greedy: list[int]) -> tuple[list[int], list[int]]:
+    """Verification of a draft trie: from its root (whose greedy next token is ``first``) down the
+    nodes whose token is the greedy token of their parent (``greedy[i]``: the model's next token
+    after node i). -> (the path's nodes, the tokens accepted: the path's and the greedy one after)."""
+    child = {(p, t): i for i, (p, t) in enumerate(zip(parents, tokens))}
+    path, node, token = [], -1, first
+    while (node, token) in child:
+        node = child[node, token]
+        path.append(node)
+        token = greedy[node]
+    return path, [tokens[i] for i in path] + [token]
+
+
+def _share(rows: int) -> int:
+    """Trie nodes each of ``rows`` rows may feed in one forward (beside its last token)."""
+    return max(0, DRAFT_TOKENS // rows - 1)
+
+
+def _trees_supported(llm: nn.Module) -> bool:
+    """Draft tries need a custom 4-D attention mask: eager and SDPA attention take one."""
+    return llm.config._attn_implementation in ("eager", "sdpa")
+
+
+def _padded(sequences: list[list[int]], pad: int, device) -> tuple[Tensor, Tensor]:
+    """Right-padded ids [B, W] and their mask [B, W] (1: a real token)."""
+    width = max(1, max(len(s) for s in sequences))
+    ids = torch.tensor([s + [pad] * (width - len(s)) for s in sequences], dtype=torch.long, device=device)
+    fed = torch.tensor([[1] * len(s) + [0] * (width - len(s)) for s in sequences], dtype=torch.long, device=device)
+    return ids, fed
+
+
+def _depths(parents: list[list[int]], width: int, device) -> Tensor:
+    """[B, W] each trie node's depth below the root (1 for its children), 0 at padding."""
+    out = torch.zeros(len(parents), width, dtype=torch.long)
+    for row, tree in enumerate(parents):
+        for i, p in enumerate(tree):
+            out[row, i] = 1 if p < 0 else out[row, p] + 1
+    return out.to(device)
+
+
+def _tree_mask(parents: list[list[int]], fed: Tensor, history: Tensor | None = None) -> Tensor:
+    """[B, 1, W, K + W] True where a fed token may attend: the cache entries its row keeps
+    (``history`` [B, K], 1: kept; none without a cache) and its ancestors among the W tokens fed
+    (``parents``: per row each fed token's parent, -1: none; ``fed`` [B, W], 1: a real token), and
+    always itself (a padding token sees only itself)."""
+    rows, width = fed.shape
+    tree = torch.zeros(rows, width, width, dtype=torch.bool)
+    for row, row_parents in enumerate(parents):
+        for i, p in enumerate(row_parents):
+            if p >= 0:
+                tree[row, i] = tree[row, p]
+            tree[row, i, i] = True
+    eye = torch.eye(width, dtype=torch.bool)
+    tree = (tree & fed.bool().cpu()[:, None, :]) | eye
+    tree = tree.to(fed.device)
+    if history is not None:
+        tree = torch.cat([history.bool()[:, None, :].expand(rows, width, history.shape[1]), tree], dim=2)
+    return tree[:, None]
+
+
+def _attention_mask(llm: nn.Module, allowed: Tensor) -> Tensor:
+    """A boolean [B, 1, Q, K] mask in the form the attention reads: SDPA takes it as it is, eager
+    attention adds it to the scores (0 or the most negative float)."""
+    if llm.config._attn_implementation == "sdpa":
+        return allowed
+    return torch.zeros(allowed.shape, device=allowed.device).masked_fill(~allowed, torch.finfo(torch.float32).min)
 
 
 @torch.no_grad()
@@ -187,18 +321,19 @@ def greedy_decode(
     max_new_tokens: int,
     stop_ids: list[int],
     pad_id: int,
-    drafts: list[list[list[int]]] | None = None,
+    drafts: list[AnswerDrafts] | None = None,
 ) -> Tensor:
     """What ``llm.generate(inputs_embeds=..., do_sample=False)`` returns, without its per-token
     machinery (logits processors, stopping criteria objects, input preparation).
 
     ``drafts`` (per row, token sequences the answer may copy: the episode's labels, the question's
-    choices) make each forward verify several tokens: a row's last token is fed with the
-    continuation :func:`draft` proposes, and the greedy tokens are accepted for as long as the
-    draft agrees with them. The answer is the same token for token (a rejected draft's cache
-    entries are masked out); at batch 1 on a CPU a forward costs about the same for one token or
-    five (reading the weights is the cost), so an answer the labels spell out takes one forward
-    after the prompt instead of one per token.
+    choices) make each forward verify several tokens: a row's last token is fed with a trie of the
+    continuations :func:`draft_tree` proposes, each trie token attending to the cache and its own
+    ancestors, and the longest path of the trie that the model's greedy tokens spell is accepted.
+    The answer is the same token for token (the cache entries of the rest of the trie are masked
+    out); at batch 1 on a CPU a forward costs about the same for one token or dozens (reading the
+    weights is the cost), so an answer the labels spell out takes one forward after the prompt, or
+    none when the prompt's forward verified drafts itself (:func:`prefill`).
 
     -> ids [B, <= max_new_tokens], a finished row continued with ``pad_id``. Extends
     ``prefix.cache`` in place: score choices from the prefix first.
@@ -206,11 +341,12 @@ def greedy_decode(
     cache, mask = prefix.cache, prefix.mask
     rows, device = prefix.logits.shape[0], prefix.logits.device
     stop = set(stop_ids)
-    masked = not prefix.full  # no padding and no rejected draft yet: no mask at all, as generate
+    trees = drafts is not None and _trees_supported(llm) and _share(rows) > 0
+    masked = not prefix.full  # no padding and no trie yet: no mask at all, as generate
     position = prefix.position[:, 0].tolist()  # of each row's last token in the cache
     out: list[list[int]] = [[] for _ in range(rows)]
     done = [False] * rows
-    accepted = [[t] for t in prefix.logits.argmax(-1).tolist()]
+    accepted = prefix.accepted or [[t] for t in prefix.logits.argmax(-1).tolist()]
     while True:
         for row, tokens in enumerate(accepted):
             for token in tokens if not done[row] else ():
@@ -220,38 +356,35 @@ def greedy_decode(
                     break
         if all(done):
             break
-        # a finished row goes on with pad_id (ignored), as generate's rows do
-        feeds = [
-            [pad_id]
-            if done[row]
-            else [out[row][-1], *draft(out[row], drafts[row], max_new_tokens - len(out[row]) - 1)]
-            if drafts is not None
-            else [pad_id if done[row] else out[row][-1]]
-            for row in range(rows)
-        ]
-        width = max(len(f) for f in feeds)
-        ids = torch.tensor([f + [pad_id] * (width - len(f)) for f in feeds], device=device)
-        positions = torch.tensor([[position[row] + 1 + k for k in range(width)] for row in range(rows)], device=device)
-        fed = torch.tensor([[1] * len(f) + [0] * (width - len(f)) for f in feeds], device=device)
+        # each row feeds its last token (the root) and its trie, whose node i is fed token i + 1; a
+        # finished row goes on with pad_id (ignored), as generate's rows do
+        share = _share(rows)  # finished rows are fed too: the width counts for every row
+        tries: list[tuple[list[int], list[int]]] = []
+        for row in range(rows):
+            limit = max_new_tokens - len(out[row]) - 1
+            tries.append(draft_tree(out[row], drafts[row], limit, share) if trees and not done[row] else ([], []))
+        feeds = [[pad_id if done[row] else out[row][-1], *tokens] for row, (tokens, _) in enumerate(tries)]
+        ids, fed = _padded(feeds, pad_id, device)
+        width = ids.shape[1]
+        depth = torch.cat([ids.new_zeros(rows, 1), _depths([p for _, p in tries], width - 1, device)], dim=1)
+        positions = torch.tensor(position, device=device)[:, None] + 1 + depth
+        if trees:
+            chains = [[-1, *(p + 1 for p in tree_parents)] for _, tree_parents in tries]
+            attention = _attention_mask(llm, _tree_mask(chains, fed, mask))
+        else:
+            masked = masked or not bool(fed.all())
+            attention = torch.cat([mask, fed], dim=1) if masked else None
         mask = torch.cat([mask, fed], dim=1)
-        masked = masked or not bool(fed.all())
         hidden = llm.get_decoder()(
-            input_ids=ids,
-            attention_mask=mask if masked else None,
-            position_ids=positions,
-            cache=cache,
-            use_cache=True,
+            input_ids=ids, attention_mask=attention, position_ids=positions, cache=cache, use_cache=True
         ).last_hidden_state  # [B, width, d]
         greedy = llm.get_output_embeddings()(hidden.flatten(0, 1)).argmax(-1).view(rows, width).tolist()
-        for row, feed in enumerate(feeds):
-            agree = 0  # draft tokens the model itself would have produced
-            while agree + 1 < len(feed) and feed[agree + 1] == greedy[row][agree]:
-                agree += 1
-            accepted[row] = greedy[row][: agree + 1]
-            position[row] += agree + 1
-            if agree + 1 < len(feed):  # the rejected draft's entries stay in the cache, masked out
-                mask[row, mask.shape[1] - width + agree + 1 :] = 0
-                masked = True
+        for row in range(rows):
+            path, accepted[row] = _accept(*tries[row], greedy[row][0], greedy[row][1:])
+            position[row] += 1 + len(path)
+            kept = torch.zeros(width, dtype=torch.long, device=device)
+            kept[[0, *(i + 1 for i in path)]] = 1
+            mask[row, -width:] *= kept
     width = max(len(o) for o in out)
     return torch.tensor([o + [pad_id] * (width - len(o)) for o in out], device=device)
 
@@ -267,6 +400,10 @@ def continuation_logprobs(llm: nn.Module, prefix: Prefix, continuations: Continu
     """
     from transformers import DynamicCache
 
+    if prefix.accepted is not None:
+        raise ValueError(
+            "a prefix whose prompts were drafted (prefill with drafts) holds draft entries: score choices from a plain prefill"
+        )
     tokens, mask, owner = continuations.input_ids, continuations.attention_mask, continuations.question_of
     cache = DynamicCache(config=llm.config)
     for index, layer in enumerate(prefix.cache.layers):

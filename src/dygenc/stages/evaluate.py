@@ -165,9 +165,7 @@ def run(
     autocast = inference_autocast(model, runtime.precision)
     table = LabelTable.load(embeddings)
     prompts = PromptBuilder(tokenizer, model.config.system_prompt)
-    layouts = (
-        ("prompt", "choices", "drafts") if runtime.greedy_loop and runtime.draft_answers else ("prompt", "choices")
-    )
+    layouts = Collator.answering_layouts(runtime.greedy_loop and runtime.draft_answers, choices=True)
     collate = Collator(table, model.config, runtime.max_graphs, prompts, layouts, count_text_tokens=True)
     grounder = Grounder(Embedder(config["text_encoder"], config["text_encoder_dtype"]), params.grounding)
     reads_graphs = model.graph_path is not None or model.config.graph_text_in_prompt
