@@ -51,6 +51,10 @@ def test_align_then_train_logs_to_mlflow_and_exports_the_model(params, prepared,
     assert aligned["enabled"] and aligned["epochs"] == 2 and 0 <= aligned["val_accuracy"] <= 1
     result = run_train(params, prepared, tmp_path)
     assert (tmp_path / "model" / "config.json").is_file() and (tmp_path / "model" / "weights.safetensors").is_file()
+    phrases = json.loads((tmp_path / "model" / "config.json").read_text())["answer_phrases"]
+    assert phrases and all(
+        isinstance(p, str) and p for p in phrases
+    )  # the verbs the sample's answers put before labels
     assert json.loads((tmp_path / "train.json").read_text())["run_id"] == result["run_id"]
     assert not (tmp_path / "ckpt" / "resume.json").exists()  # finished: nothing to resume
     client = mlflow.MlflowClient(params.mlflow.tracking_uri)

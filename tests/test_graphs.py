@@ -98,3 +98,17 @@ def test_normalize_answer():
 def test_textualize_uses_the_authors_format():
     text = textualize(graph([(0, 1, "holding")]), 3)
     assert text == "Start of graph 3\nNodes:\n0: person, 1: cup\nEdges:\n0 holding 1\nEnd of graph 3"
+
+
+def test_answer_phrases_are_what_answers_put_before_a_label_most_frequent_first():
+    from dygenc.data.graphs import answer_phrases
+
+    answers = [
+        ("put down cup/glass/bottle", ["cup", "cup/glass/bottle"]),  # the longest label that ends the answer
+        ("put down book", ["book"]),
+        ("threw book", ["book", "towel"]),
+        ("book", ["book"]),  # the label alone: no phrase
+        ("ran away", ["book"]),  # no label at the end
+    ]
+    assert answer_phrases(answers) == ["put down", "threw"]
+    assert answer_phrases(answers, limit=1) == ["put down"]

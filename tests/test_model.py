@@ -387,6 +387,10 @@ def test_merged_greedy_loop_answers_token_for_token_as_generate(data, tmp_path, 
     for drafts in ([[a] for a in answers], [[d] for d in diverging], [[d, a] for d, a in zip(diverging, answers)]):
         drafted = dataclasses.replace(batch, answer_drafts=[AnswerDrafts(d, d) for d in drafts])
         assert torch.equal(fast.generate(drafted, 8, stops, prompts.pad_id), want)
+    # a phrase (each answer's first token) followed by every label (the answers' and the diverging rest)
+    labels = [a[1:] for a in answers] + [d[1:] for d in diverging]
+    phrased = [AnswerDrafts([], labels, [a[:1]], [a[:1]]) for a in answers]
+    assert torch.equal(fast.generate(dataclasses.replace(batch, answer_drafts=phrased), 8, stops, prompts.pad_id), want)
     own = want_single[0].tolist()
     own = own[: next((i for i, t in enumerate(own) if t in stops), len(own) - 1) + 1]
     calls = []
@@ -452,6 +456,18 @@ def test_draft_tree_merges_the_continuations_of_the_longest_tail_and_every_candi
     assert draft_tree([3], drafts, limit=8, budget=2) == ([4, 2], [-1, 0])  # within the opening form too
     assert draft_tree([5], drafts, limit=8, budget=3) == ([6, 7, 2], [-1, 0, 1])
     assert draft_tree([5], AnswerDrafts([], []), limit=8, budget=64) == ([], [])
+
+
+def test_draft_tree_follows_a_phrase_with_every_label():
+    from dygenc.model.llm import draft_tree
+
+    # labels 7 and 8 (inner forms 17 2 and 18 2), the phrase 3 4 ("put down"; inner form 13 4)
+    drafts = AnswerDrafts([[7, 2], [8, 2]], [[17, 2], [18, 2]], [[3, 4]], [[13, 4]])
+    tokens, parents = draft_tree([3], drafts, limit=8, budget=64)  # "put" -> "down", then a label
+    assert tokens[:5] == [4, 17, 2, 18, 2] and parents[:5] == [-1, 0, 1, 0, 3]
+    tokens, parents = draft_tree([3, 4], drafts, limit=8, budget=64)  # the phrase is complete: the labels
+    assert tokens[:4] == [17, 2, 18, 2] and parents[:4] == [-1, 0, -1, 2]
+    assert draft_tree([], drafts, limit=8, budget=64) == ([7, 2, 8, 2], [-1, 0, -1, 2])  # an answer's start: labels
 
 
 def test_draft_tree_acceptance_follows_the_greedy_tokens_down_the_trie():

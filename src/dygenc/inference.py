@@ -112,7 +112,8 @@ class Answerer:
         if self.settings.retrieval.enabled if retrieval is None else retrieval:
             samples = [retrieve(s, table, self.settings.retrieval) for s in samples]
         layouts = Collator.answering_layouts(self.settings.greedy_loop and self.settings.draft_answers)
-        batch = Collator(table, self.model.config, cap, self.prompts, layouts)(samples)
+        phrases = self.config.get("answer_phrases", ())
+        batch = Collator(table, self.model.config, cap, self.prompts, layouts, draft_phrases=phrases)(samples)
         with self.autocast():
             ids = self.model.generate(
                 batch,

@@ -8,6 +8,7 @@ them; its LLM part fills the soft-token slots that the collator laid out in the 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -90,7 +91,8 @@ class Collator:
     ``model`` decides the graph part (graphs to encode, graphs as text, or none) and the number of
     soft tokens; ``prompts`` (absent for stage 1, which trains the graph path alone) builds the token
     ``layouts`` asked for: ``answer``, ``prompt``, ``choices``, and ``drafts`` (the episode's labels
-    and the question's choices as decoding drafts). ``count_text_tokens`` adds each
+    and the question's choices as decoding drafts, with ``draft_phrases``: the phrases the trained
+    model's answers put before a label). ``count_text_tokens`` adds each
     question's full-text token count to its record (compression), which costs a tokenization of
     ~1,000 tokens a question. With ``model.subgraph_text`` each question's PCST subgraph of its episode
     follows its soft tokens as text (its tokens count as graph tokens). ``flip_pe_signs`` (training) flips each graph's Laplacian eigenvectors
@@ -119,6 +121,7 @@ class Collator:
         flip_pe_signs: bool = False,
         rename: LabelRenamer | None = None,
         embedder: Embedder | None = None,
+        draft_phrases: Sequence[str] = (),
     ) -> None:
         unknown = set(layouts) - set(self.LAYOUTS)
         if unknown or (layouts and prompts is None):
@@ -126,6 +129,7 @@ class Collator:
         if {"choices", "drafts"} & set(layouts) and "prompt" not in layouts:
             raise ValueError("the choices and drafts layouts continue the prompt layout: ask for it too")
         self.table = table
+        self.draft_phrases = list(draft_phrases)
         self.model = model
         self.max_graphs = max_graphs
         self.prompts = prompts
@@ -245,7 +249,8 @@ class Collator:
                 batch.choice_tokens = self.prompts.continuations(list(texts), list(owners))
         if "drafts" in self.layouts:
             batch.answer_drafts = [
-                self.prompts.drafts([*episode_labels(s.frames), *s.question.choices]) for s in samples
+                self.prompts.drafts([*episode_labels(s.frames), *s.question.choices], self.draft_phrases)
+                for s in samples
             ]
 
     def _record(self, sample: QuestionSample, note: str | None) -> dict:

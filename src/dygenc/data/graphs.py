@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import re
 import string
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -95,6 +96,19 @@ PERSON = "person"  # the subject of every question: never its answer, never rena
 def episode_labels(frames: Sequence[Frame]) -> list[str]:
     """The distinct node labels of a graph sequence but the person, in order of first appearance."""
     return list(dict.fromkeys(label for f in frames for label in f.graph.nodes if label != PERSON))
+
+
+def answer_phrases(answers: Iterable[tuple[str, Sequence[str]]], limit: int = 64) -> list[str]:
+    """The words answers put before a label of their episode (*threw* in *threw book*, *put down* in
+    *put down cup*), from (answer, the episode's labels) pairs, most frequent first and at most
+    ``limit``: decoding drafts them, followed by the labels of the episode it answers about."""
+    counts: Counter[str] = Counter()
+    for answer, labels in answers:
+        for label in sorted(labels, key=len, reverse=True):
+            if answer.endswith(f" {label}") and answer[: -len(label) - 1].strip():
+                counts[answer[: -len(label) - 1].strip()] += 1
+                break
+    return [phrase for phrase, _ in counts.most_common(limit)]
 
 
 @dataclass

@@ -15,7 +15,7 @@ pieces one by one gives the ids the whole text would.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -75,10 +75,13 @@ class Continuations:
 class AnswerDrafts:
     """Token sequences an answer may copy (an episode's labels, a question's choices), each followed
     by the end-of-turn marker, as it would be generated: as the answer's first word (``opening``)
-    and after a space inside the answer (``inner``)."""
+    and after a space inside the answer (``inner``); and the phrases answers put before a label
+    (:func:`~dygenc.data.graphs.answer_phrases`), in the same two forms, without the marker."""
 
     opening: list[list[int]]
     inner: list[list[int]]
+    phrase_opening: list[list[int]] = field(default_factory=list)
+    phrase_inner: list[list[int]] = field(default_factory=list)
 
 
 class PromptBuilder:
@@ -141,11 +144,17 @@ class PromptBuilder:
     def answer_ids(self, answer: str) -> list[int]:
         return self.plain(answer) + self.turn_end_ids
 
-    def drafts(self, texts: list[str]) -> AnswerDrafts:
-        """What an answer may copy (labels, choices) as decoding drafts."""
+    def drafts(self, texts: list[str], phrases: list[str] = ()) -> AnswerDrafts:
+        """What an answer may copy (labels, choices) and the phrases that precede a label, as
+        decoding drafts."""
         end = (self.turn_end_ids or [self.tokenizer.eos_token_id])[:1]
         unique = list(dict.fromkeys(texts))
-        return AnswerDrafts([self.plain(t) + end for t in unique], [self.plain(f" {t}") + end for t in unique])
+        return AnswerDrafts(
+            [self.plain(t) + end for t in unique],
+            [self.plain(f" {t}") + end for t in unique],
+            [self.plain(p) for p in phrases],
+            [self.plain(f" {p}") for p in phrases],
+        )
 
     def continuations(self, answers: list[str], question_of: list[int]) -> Continuations:
         """Each answer (with the end-of-turn marker, as trained) as the continuation of the prompt of

@@ -159,9 +159,9 @@ DRAFT_TOKENS = 32
 @torch.no_grad()
 def prefill(llm: nn.Module, embeds: Tensor, attention_mask: Tensor, drafts: list[AnswerDrafts] | None = None) -> Prefix:
     """embeds: [B, T, d] left-padded prompts; attention_mask: [B, T]. Positions follow ``generate``:
-    the mask's running count. ``drafts`` (per row, what an answer may copy) go into
-    the same forward as a trie after the prompt, so that an answer a draft spells is verified by the
-    prompt's own forward (see :func:`greedy_decode`); its prefix cannot score choices."""
+    the mask's running count. ``drafts`` (per row, what an answer may copy) go into the same forward
+    as a trie after the prompt, so that an answer a draft spells is verified by the prompt's own
+    forward (see :func:`greedy_decode`); such a prefix cannot score choices."""
     from transformers import DynamicCache
 
     mask = attention_mask.long()
@@ -214,36 +214,48 @@ def draft_tree(
 ) -> tuple[list[int], list[int]]:
     """Prompt-lookup drafting, several drafts at once: what follows the longest tail (at most
     ``longest`` tokens) of ``generated`` wherever it occurs in the token sequences the answer is
-    likely to copy (labels, choices), then every such sequence from its start, as the answer's first
-    word or, once the answer has begun, after a space (a label after a word none holds: *threw* +
-    *book*). Each draft is cut at ``limit`` tokens; they are merged into one trie of at most
-    ``budget`` nodes.
+    likely to copy (labels, choices, and the phrases before a label, each then followed by every
+    label: *th* -> *rew* + *book*), then every label and choice from its start, as the answer's
+    first word or, once the answer has begun, after a space (a label after a word no draft holds).
+    Each draft is cut at ``limit`` tokens; they are merged into one trie of at most ``budget`` nodes.
 
     -> (tokens, parents): node i holds ``tokens[i]`` and continues node ``parents[i]`` (-1: the
     last generated token).
     """
-    candidates = drafts.opening + drafts.inner
-    sequences: list[list[int]] = []
-    for n in range(min(longest, len(generated)), 0, -1):
-        tail = generated[-n:]
-        sequences = [c[s + n : s + n + limit] for c in candidates for s in range(len(c) - n) if c[s : s + n] == tail]
-        if sequences:
-            break
-    sequences += [c[:limit] for c in (drafts.inner if generated else drafts.opening)]
     tokens: list[int] = []
     parents: list[int] = []
     node_of: dict[tuple[int, int], int] = {}
-    for sequence in sequences:
+    for sequence in _drafts(generated, drafts, longest):
         parent = -1
-        for token in sequence:
+        for token in sequence[:limit]:
             if (parent, token) not in node_of:
                 if len(tokens) == budget:
-                    break
+                    return tokens, parents
                 node_of[parent, token] = len(tokens)
                 tokens.append(token)
                 parents.append(parent)
             parent = node_of[parent, token]
     return tokens, parents
+
+
+def _drafts(generated: list[int], drafts: AnswerDrafts, longest: int):
+    """The drafts of :func:`draft_tree`, best first."""
+    found = False
+    for n in range(min(longest, len(generated)), 0, -1):
+        tail = generated[-n:]
+        for candidate in drafts.opening + drafts.inner:
+            for s in range(len(candidate) - n):
+                if candidate[s : s + n] == tail:
+                    found = True
+                    yield candidate[s + n :]
+        for phrase in drafts.phrase_opening + drafts.phrase_inner:
+            for s in range(len(phrase) - n + 1):
+                if phrase[s : s + n] == tail:
+                    found = True
+                    yield from (phrase[s + n :] + label for label in drafts.inner)
+        if found:
+            break
+    yield from drafts.inner if generated else drafts.opening
 
 
 def _accept(tokens: list[int], parents: list[int], first: int, greedy: list[int]) -> tuple[list[int], list[int]]:
@@ -326,8 +338,8 @@ def greedy_decode(
     """What ``llm.generate(inputs_embeds=..., do_sample=False)`` returns, without its per-token
     machinery (logits processors, stopping criteria objects, input preparation).
 
-    ``drafts`` (per row, token sequences the answer may copy: the episode's labels, the question's
-    choices) make each forward verify several tokens: a row's last token is fed with a trie of the
+    ``drafts`` (per row, what the answer may copy: the episode's labels, the question's choices, the
+    phrases answers put before a label) make each forward verify several tokens: a row's last token is fed with a trie of the
     continuations :func:`draft_tree` proposes, each trie token attending to the cache and its own
     ancestors, and the longest path of the trie that the model's greedy tokens spell is accepted.
     The answer is the same token for token (the cache entries of the rest of the trie are masked

@@ -166,7 +166,15 @@ def run(
     table = LabelTable.load(embeddings)
     prompts = PromptBuilder(tokenizer, model.config.system_prompt)
     layouts = Collator.answering_layouts(runtime.greedy_loop and runtime.draft_answers, choices=True)
-    collate = Collator(table, model.config, runtime.max_graphs, prompts, layouts, count_text_tokens=True)
+    collate = Collator(
+        table,
+        model.config,
+        runtime.max_graphs,
+        prompts,
+        layouts,
+        count_text_tokens=True,
+        draft_phrases=config.get("answer_phrases", ()),
+    )
     grounder = Grounder(Embedder(config["text_encoder"], config["text_encoder_dtype"]), params.grounding)
     reads_graphs = model.graph_path is not None or model.config.graph_text_in_prompt
     reported = cfg.splits[0]

@@ -18,9 +18,10 @@ from safetensors.torch import load_file
 from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import Embedder, LabelTable
+from dygenc.data.graphs import answer_phrases, episode_labels
 from dygenc.data.prompts import PromptBuilder
 from dygenc.data.renaming import LabelRenamer
-from dygenc.data.shards import shard_info
+from dygenc.data.shards import QuestionStream, shard_info
 from dygenc.errors import DataError, ParamsError
 from dygenc.io import load_json, write_json
 from dygenc.model.checkpoint import assert_same_architecture, build_model, save_model
@@ -73,6 +74,12 @@ def start_from_alignment(model: DyGEnc, align_dir: Path, table: LabelTable, prom
         [prompts.plain(t) for t in short],
     )
     return info
+
+
+def training_phrases(shards: str) -> list[str]:
+    """The phrases training answers put before a label (decoding drafts them at answer time)."""
+    stream = QuestionStream(f"{shards.rstrip('/')}/train")
+    return answer_phrases((s.question.answer, episode_labels(s.frames)) for s in stream if s.question.answer)
 
 
 def _fingerprint(params: Params, align_info: dict, shards: str) -> str:
@@ -219,6 +226,7 @@ def run(
             "text_encoder_dtype": table.dtype,
             "lap_pe_k": data["lap_pe_k"],
             "dataset": data["dataset"],
+            "answer_phrases": training_phrases(shards),
             "mlflow_run_id": logger.run_id,
             "train": result,
         },
