@@ -15,6 +15,7 @@ pieces one by one gives the ids the whole text would.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -144,7 +145,7 @@ class PromptBuilder:
     def answer_ids(self, answer: str) -> list[int]:
         return self.plain(answer) + self.turn_end_ids
 
-    def drafts(self, texts: list[str], phrases: list[str] = ()) -> AnswerDrafts:
+    def drafts(self, texts: list[str], phrases: Sequence[str] = ()) -> AnswerDrafts:
         """What an answer may copy (labels, choices) and the phrases that precede a label, as
         decoding drafts."""
         end = (self.turn_end_ids or [self.tokenizer.eos_token_id])[:1]
