@@ -78,7 +78,7 @@ align:                          # stage 1: graph path alone against answer embed
   seed: 0
   shuffle_buffer: 2000          # questions shuffled at once (whole episodes with episode_batches)
   episode_batches: true         # batches of whole episodes: each graph encoded once for all its questions
-  flip_pe_signs: false          # random Laplacian-PE signs per graph while training
+  flip_pe_signs: true           # random Laplacian-PE signs per graph while training (false: the signs of prepare)
 
 train:                          # stage 2: the whole model
   epochs: 3                     # each a quarter of the training split (limit_train_batches)
@@ -95,7 +95,7 @@ train:                          # stage 2: the whole model
   seed: 0
   shuffle_buffer: 2000
   episode_batches: true
-  flip_pe_signs: false
+  flip_pe_signs: true
   rename_labels: 0.0            # share of training episodes whose objects are renamed on the fly to random words (0: the paper; needs embed.rename_words)
   val_accuracy_questions: 64    # greedy accuracy on the first N validation questions each epoch
   val_max_new_tokens: 12

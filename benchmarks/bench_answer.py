@@ -1,7 +1,8 @@
 """Benchmark of answering: latency per question at batch 1 (p50 / p95) and batched throughput,
 through the Python API and through the served model, for the reference decoding path (the adapter
 beside the LLM, Hugging Face ``generate``) and the fast one (LoRA merged at load, a plain greedy
-loop over the KV cache that verifies drafts from the episode's labels), all in one run so that their ratios hold on a shared, noisy machine.
+loop over the KV cache that verifies a trie of drafts: the episode's labels and the phrases of the
+training answers), all in one run so that their ratios hold on a shared, noisy machine.
 
 It answers questions of a split of the shards with a trained model folder (default
 ``artifacts/model``, written by ``make demo``), through the same path as ``dygenc answer`` (label
@@ -42,14 +43,16 @@ from dygenc.io import write_json
 from dygenc.params import load_params
 from dygenc.registry import save_pyfunc
 
-# (name, merge_lora, greedy_loop, draft_answers, attention): the reference, each lever alone, and the fast path
+# (name, merge_lora, greedy_loop, draft_answers, attention, phrases): the reference, each lever alone,
+# the drafts without the phrases of the training answers, and the fast path
 PATHS = [
-    ("reference", False, False, False, "eager"),
-    ("merged LoRA", True, False, False, "eager"),
-    ("greedy loop", False, True, False, "eager"),
-    ("merged + loop", True, True, False, "eager"),
-    ("merged + loop + drafts", True, True, True, "eager"),
-    ("merged + loop + drafts, sdpa", True, True, True, "sdpa"),
+    ("reference", False, False, False, "eager", True),
+    ("merged LoRA", True, False, False, "eager", True),
+    ("greedy loop", False, True, False, "eager", True),
+    ("merged + loop", True, True, False, "eager", True),
+    ("merged + loop + label drafts", True, True, True, "eager", False),
+    ("merged + loop + drafts", True, True, True, "eager", True),
+    ("merged + loop + drafts, sdpa", True, True, True, "sdpa", True),
 ]
 
 
@@ -152,11 +155,14 @@ def main() -> None:
     rows, reference = [], None
     for threads in args.threads:
         torch.set_num_threads(threads)
-        for name, merge, loop, drafts, attention in PATHS:
+        for name, merge, loop, drafts, attention, phrases in PATHS:
             settings = dataclasses.replace(
                 base, merge_lora=merge, greedy_loop=loop, draft_answers=drafts, attn_implementation=attention
             )
-            answer = functools.partial(Answerer(args.model, settings).answer, retrieval=False)
+            answerer = Answerer(args.model, settings)
+            if not phrases:  # the labels and choices alone
+                answerer.config.pop("answer_phrases", None)
+            answer = functools.partial(answerer.answer, retrieval=False)
             if reference is None:  # fill the embedding cache first: every path then reads the same vectors
                 for episode, question in pairs:
                     answer(episode, [question])
