@@ -31,6 +31,7 @@ import sys
 import tempfile
 import time
 import urllib.request
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -76,14 +77,17 @@ def by_episode(pairs, batch: int) -> list[tuple[dict, list[str]]]:
     return [(e, asked[i : i + batch]) for e, asked in grouped.values() for i in range(0, len(asked), batch)]
 
 
-def timed(call, pairs, batch: int) -> tuple[dict, list[list[str]]]:
-    """Latency of ``call(episode, questions)`` at batch 1 and throughput batched, and the answers."""
+def timed(call, pairs, batch: int, forwards=None) -> tuple[dict, list[list[str]]]:
+    """Latency of ``call(episode, questions)`` at batch 1 and throughput batched, and the answers;
+    with ``forwards`` (a list the LLM's decoder appends to on each forward), the forwards per answer."""
     call(pairs[0][0], [pairs[0][1]])  # warm-up
-    latencies, answers = [], []
+    latencies, answers, counts = [], [], []
     for episode, question in pairs:
+        before = len(forwards) if forwards is not None else 0
         start = time.perf_counter()
         answers.append(call(episode, [question]))
         latencies.append(time.perf_counter() - start)
+        counts.append(len(forwards) - before if forwards is not None else 0)
     start = time.perf_counter()
     answered = sum(len(call(episode, asked)) for episode, asked in by_episode(pairs, batch))
     return {
@@ -92,6 +96,7 @@ def timed(call, pairs, batch: int) -> tuple[dict, list[list[str]]]:
         "batch1_questions_per_s": len(latencies) / sum(latencies),
         "batched_questions_per_s": answered / (time.perf_counter() - start),
         "questions": len(pairs),
+        **({"llm_forwards": dict(sorted(Counter(counts).items()))} if forwards is not None else {}),
     }, [[a["answer"] for a in row] for row in answers]
 
 
@@ -163,10 +168,14 @@ def main() -> None:
             if not phrases:  # the labels and choices alone
                 answerer.config.pop("answer_phrases", None)
             answer = functools.partial(answerer.answer, retrieval=False)
+            forwards: list[int] = []
+            llm = answerer.model.llm
+            llm = llm.get_base_model() if hasattr(llm, "get_base_model") else llm  # the adapter's model
+            llm.get_decoder().register_forward_hook(lambda *_, seen=forwards: seen.append(1))
             if reference is None:  # fill the embedding cache first: every path then reads the same vectors
                 for episode, question in pairs:
                     answer(episode, [question])
-            figures, answers = timed(answer, pairs, args.batch)
+            figures, answers = timed(answer, pairs, args.batch, forwards)
             reference = answers if reference is None else reference
             print(f"api {name}, {threads} threads: p50 {figures['latency_p50_ms']:.0f} ms", flush=True)
             rows.append(
@@ -197,13 +206,13 @@ def main() -> None:
         "rows": rows,
     }
     print(
-        f"{'via':<6} {'path':<38} {'thr/w':>5} {'p50 ms':>7} {'p95 ms':>7} {'q/s b1':>7} {'q/s bat':>8} {'x p50':>6} same"
+        f"{'via':<6} {'path':<38} {'thr/w':>5} {'p50 ms':>7} {'p95 ms':>7} {'q/s b1':>7} {'q/s bat':>8} {'x p50':>6} same  LLM forwards: answers"
     )
     for r in rows:
         print(
             f"{r['via']:<6} {r['path']:<38} {r.get('threads', r.get('workers')):>5} {r['latency_p50_ms']:>7.0f} "
             f"{r['latency_p95_ms']:>7.0f} {r['batch1_questions_per_s']:>7.2f} {r['batched_questions_per_s']:>8.2f} "
-            f"{r['p50_speedup']:>6.2f} {r['same_answers']}"
+            f"{r['p50_speedup']:>6.2f} {r['same_answers']!s:<5} {r.get('llm_forwards', '')}"
         )
     print(f"load average (1 min): {load:.1f} at the start, {report['load_average_1min']['end']:.1f} at the end")
     write_json(args.out, report)
