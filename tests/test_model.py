@@ -374,33 +374,33 @@ def test_merged_greedy_loop_answers_token_for_token_as_generate(data, tmp_path, 
     assert (want == prompts.pad_id).any() and want.shape[1] > 1
     single = small_batch(data, reference, prompts, n=1)  # batch 1: no padding, no mask
     want_single = reference.generate(single, 8, stops, prompts.pad_id, loop=False)
+    assert torch.equal(reference.generate(batch, 8, stops, prompts.pad_id), want)  # the loop over the adapter
+    # drafted decoding gives the same tokens: a row's own answer (accepted whole), a draft that agrees
+    # for one token and then diverges (rejected midway: its cache entries masked out), no draft at all,
+    # and a phrase (each answer's first token) followed by every label
+    answers = [row[: next((i for i, t in enumerate(row) if t in stops), len(row) - 1) + 1] for row in want.tolist()]
+    diverging = [a[:2] + [(a[2] + 1) if len(a) > 2 else 0] + a[3:] for a in answers]
+    labels = [a[1:] for a in answers] + [d[1:] for d in diverging]
+    drafted = [[AnswerDrafts([a], [a]) for a in answers], [AnswerDrafts([d], [d]) for d in diverging]]
+    drafted.append([AnswerDrafts([d, a], [d, a]) for d, a in zip(diverging, answers)])
+    drafted.append([AnswerDrafts([], labels, [a[:1]], [a[:1]]) for a in answers])
+    own = want_single[0].tolist()
+    own = own[: next((i for i, t in enumerate(own) if t in stops), len(own) - 1) + 1]
     for attention in ("eager", "sdpa"):
         fast, _, _ = load_model(tmp_path / "model", attention, merge_lora=True)
         assert not any("lora" in name for name, _ in fast.named_parameters())
         assert torch.equal(fast.generate(batch, 8, stops, prompts.pad_id), want), attention
         assert torch.equal(fast.generate(single, 8, stops, prompts.pad_id), want_single), attention
-    assert torch.equal(reference.generate(batch, 8, stops, prompts.pad_id), want)  # the loop over the adapter
-    # drafted decoding gives the same tokens: a row's own answer (accepted whole), a draft that agrees
-    # for one token and then diverges (rejected midway: its cache entries masked out), no draft at all
-    answers = [row[: next((i for i, t in enumerate(row) if t in stops), len(row) - 1) + 1] for row in want.tolist()]
-    diverging = [a[:2] + [(a[2] + 1) if len(a) > 2 else 0] + a[3:] for a in answers]
-    for drafts in ([[a] for a in answers], [[d] for d in diverging], [[d, a] for d, a in zip(diverging, answers)]):
-        drafted = dataclasses.replace(batch, answer_drafts=[AnswerDrafts(d, d) for d in drafts])
-        assert torch.equal(fast.generate(drafted, 8, stops, prompts.pad_id), want)
-    # a phrase (each answer's first token) followed by every label (the answers' and the diverging rest)
-    labels = [a[1:] for a in answers] + [d[1:] for d in diverging]
-    phrased = [AnswerDrafts([], labels, [a[:1]], [a[:1]]) for a in answers]
-    assert torch.equal(fast.generate(dataclasses.replace(batch, answer_drafts=phrased), 8, stops, prompts.pad_id), want)
-    own = want_single[0].tolist()
-    own = own[: next((i for i, t in enumerate(own) if t in stops), len(own) - 1) + 1]
-    calls = []
-    hook = fast._base.get_decoder().register_forward_hook(lambda *args: calls.append(1))
-    assert torch.equal(
-        fast.generate(dataclasses.replace(single, answer_drafts=[AnswerDrafts([own], [])]), 8, stops, prompts.pad_id),
-        want_single,
-    )
-    hook.remove()
-    assert len(calls) == 1  # the prompt's forward verified the whole drafted answer
+        for drafts in drafted:
+            result = fast.generate(dataclasses.replace(batch, answer_drafts=drafts), 8, stops, prompts.pad_id)
+            assert torch.equal(result, want), attention
+        calls = []
+        hook = fast._base.get_decoder().register_forward_hook(lambda *args, seen=calls: seen.append(1))
+        own_draft = [AnswerDrafts([own], [])]
+        result = fast.generate(dataclasses.replace(single, answer_drafts=own_draft), 8, stops, prompts.pad_id)
+        hook.remove()
+        assert torch.equal(result, want_single), attention
+        assert len(calls) == 1, attention  # the prompt's forward verified the whole drafted answer
 
 
 @pytest.mark.parametrize("attention", ["eager", "sdpa"])
