@@ -152,8 +152,9 @@ class Prefix:
 
 
 # tokens of drafts one forward verifies, shared by the batch's rows: at batch 1 on a CPU a forward
-# reads every weight whatever its length, so 32 tokens cost about as much as one (64: a third more)
-DRAFT_TOKENS = 32
+# reads every weight whatever its length, so 32 tokens cost about as much as one (64: a third more);
+# 48 hold two phrases that share a first token (threw, throw) each followed by ~8 labels
+DRAFT_TOKENS = 48
 
 
 @torch.no_grad()
