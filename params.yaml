@@ -62,6 +62,7 @@ model:
     ffn_mult: 4
     dropout: 0.1
     question_aware: true        # add the question's embedding to the queries (false: the paper)
+    frame_offsets: 3            # W: each later layer also attends up to W frames after / before what the layer before found, weights read off the question (0: the paper)
   lora:
     r: 8
     alpha: 16

@@ -11,7 +11,7 @@ from dygenc.errors import DataError, ParamsError
 from dygenc.model.checkpoint import assert_same_architecture, build_model, load_model, save_model
 from dygenc.model.graph_encoder import GraphTransformer
 from dygenc.model.projector import Projector
-from dygenc.model.qformer import QFormer
+from dygenc.model.qformer import OFFSET_GAIN, QFormer
 from dygenc.model.temporal import RotaryTimeEncoding, build_temporal_encoding
 from dygenc.training import DyGEncModule, lr_multiplier
 
@@ -90,6 +90,33 @@ def test_padding_frames_change_nothing():
     mask = torch.tensor([[False] * 3 + [True] * 4])
     alone = qformer(tokens, torch.zeros(1, 3, dtype=torch.bool)).queries
     assert torch.allclose(alone, qformer(padded, mask).queries, atol=1e-5)
+
+
+def test_frame_offsets_attend_relative_to_what_the_layer_before_found():
+    torch.manual_seed(0)
+    kwargs = dict(dim=8, num_queries=1, layers=2, heads=2, ffn_mult=4, dropout=0.0, question_dim=6)
+    tokens, question = torch.randn(2, 6, 8), torch.randn(2, 6)
+    padding = torch.tensor([[False] * 6, [False] * 4 + [True] * 2])
+    plain = QFormer(**kwargs).eval()
+    offsets = QFormer(**kwargs, frame_offsets=2).eval()
+    offsets.load_state_dict(plain.state_dict(), strict=False)
+    # zero offset weights at the start: exactly the paper's Q-Former
+    assert torch.allclose(plain(tokens, padding, question).queries, offsets(tokens, padding, question).queries, atol=1e-6)
+
+    # a weight on offset +1 only: layer 2 leans on the frame right after each frame layer 1 attended
+    with torch.no_grad():
+        offsets.offset_proj.bias.view(2, 5).copy_(torch.tensor([0.0, 0.0, 0.0, 3.0, 0.0]))
+    out = offsets(tokens, padding, question, return_attention=True)
+    first, second = out.attention
+    logits_gain = torch.log(second) - torch.log(plain(tokens, padding, question, return_attention=True).attention[1])
+    shifted = torch.nn.functional.pad(first, (1, 0))[..., :6]  # attention of frame j - 1
+    centred = logits_gain - logits_gain[..., :1]  # softmax logits are known up to a constant per row
+    expected = OFFSET_GAIN * 3.0 * (shifted - shifted[..., :1])
+    assert torch.allclose(centred[0], expected[0], atol=1e-4)
+    assert torch.allclose(centred[1, ..., :4], expected[1, ..., :4], atol=1e-4)
+    assert (second[1, ..., 4:] == 0).all()  # padding stays unattended
+    with pytest.raises(ValueError, match="question_dim"):
+        QFormer(**{**kwargs, "question_dim": None}, frame_offsets=1)
 
 
 def test_graph_path_output_of_a_question_does_not_depend_on_its_batch(tiny_params, data):
@@ -441,41 +468,50 @@ def test_choice_scores_from_the_prompt_cache_equal_a_forward_of_prompt_and_choic
     assert cached.shape == (choices.input_ids.shape[0],) and len(set(cached.tolist())) > 1
 
 
-def test_draft_tree_merges_the_continuations_of_the_longest_tail_and_every_candidate_start():
+def _trie(generated, drafts, limit, budget):
     from dygenc.model.llm import draft_tree
 
+    trie = draft_tree(generated, drafts, limit=limit, budget=budget)
+    return trie.tokens, trie.parents
+
+
+def test_draft_tree_merges_the_continuations_of_the_longest_tail_and_every_candidate_start():
     drafts = AnswerDrafts(opening=[[3, 4, 2]], inner=[[5, 6, 7, 2], [1, 5, 9, 2], [5, 6, 8, 2]])
     # after [5]: 6 7 2 | 9 2 | (6) 8 2 (the tail's continuations), then the inner starts 5 6 7 2 | 1 5 9 2 | (5 6) 8 2
-    tokens, parents = draft_tree([5], drafts, limit=8, budget=64)
+    tokens, parents = _trie([5], drafts, limit=8, budget=64)
     assert tokens[:7] == [6, 7, 2, 9, 2, 8, 2] and parents[:7] == [-1, 0, 1, -1, 3, 0, 5]
     assert len(tokens) == 7 + 4 + 4 + 2
-    tokens, parents = draft_tree([1, 5], drafts, limit=8, budget=64)
+    tokens, parents = _trie([1, 5], drafts, limit=8, budget=64)
     assert tokens[:2] == [9, 2] and parents[:2] == [-1, 0]  # a longer tail wins
-    assert draft_tree([0], drafts, limit=1, budget=64) == ([5, 1], [-1, -1])  # no tail: the starts, cut at limit
-    assert draft_tree([], drafts, limit=8, budget=64) == ([3, 4, 2], [-1, 0, 1])  # the answer's first word
-    assert draft_tree([3], drafts, limit=8, budget=2) == ([4, 2], [-1, 0])  # within the opening form too
-    assert draft_tree([5], drafts, limit=8, budget=3) == ([6, 7, 2], [-1, 0, 1])
-    assert draft_tree([5], AnswerDrafts([], []), limit=8, budget=64) == ([], [])
+    assert _trie([0], drafts, limit=1, budget=64) == ([5, 1], [-1, -1])  # no tail: the starts, cut at limit
+    assert _trie([], drafts, limit=8, budget=64) == ([3, 4, 2], [-1, 0, 1])  # the answer's first word
+    assert _trie([3], drafts, limit=8, budget=2) == ([4, 2], [-1, 0])  # within the opening form too
+    assert _trie([5], drafts, limit=8, budget=3) == ([6, 7, 2], [-1, 0, 1])
+    assert _trie([5], AnswerDrafts([], []), limit=8, budget=64) == ([], [])
 
 
 def test_draft_tree_follows_a_phrase_with_every_label():
-    from dygenc.model.llm import draft_tree
-
     # labels 7 and 8 (inner forms 17 2 and 18 2), the phrase 3 4 ("put down"; inner form 13 4)
     drafts = AnswerDrafts([[7, 2], [8, 2]], [[17, 2], [18, 2]], [[3, 4]], [[13, 4]])
-    tokens, parents = draft_tree([3], drafts, limit=8, budget=64)  # "put" -> "down", then a label
+    tokens, parents = _trie([3], drafts, limit=8, budget=64)  # "put" -> "down", then a label
     assert tokens[:5] == [4, 17, 2, 18, 2] and parents[:5] == [-1, 0, 1, 0, 3]
-    tokens, parents = draft_tree([3, 4], drafts, limit=8, budget=64)  # the phrase is complete: the labels
+    tokens, parents = _trie([3, 4], drafts, limit=8, budget=64)  # the phrase is complete: the labels
     assert tokens[:4] == [17, 2, 18, 2] and parents[:4] == [-1, 0, -1, 2]
-    assert draft_tree([], drafts, limit=8, budget=64) == ([7, 2, 8, 2], [-1, 0, -1, 2])  # an answer's start: labels
+    assert _trie([], drafts, limit=8, budget=64) == ([7, 2, 8, 2], [-1, 0, -1, 2])  # an answer's start: labels
 
 
 def test_draft_tree_acceptance_follows_the_greedy_tokens_down_the_trie():
-    from dygenc.model.llm import _accept
+    from dygenc.model.llm import DraftTrie, _verify
 
-    tokens, parents = [6, 7, 2, 9, 2, 8], [-1, 0, 1, -1, 3, 0]
+    trie = DraftTrie()
+    for parent, token in zip([-1, 0, 1, -1, 3, 0], [6, 7, 2, 9, 2, 8]):
+        trie.add(parent, token)
     # the model's greedy token after each node: after 6 it says 8 (the third branch), after 8 it says 3
     greedy = [8, 0, 0, 0, 0, 3]
-    assert _accept(tokens, parents, 6, greedy) == ([0, 5], [6, 8, 3])
-    assert _accept(tokens, parents, 9, [0, 0, 0, 2, 4, 0]) == ([3, 4], [9, 2, 4])
-    assert _accept(tokens, parents, 4, greedy) == ([], [4])  # no branch starts with the greedy token
+    assert trie.accept(6, greedy) == ([0, 5], [6, 8, 3])
+    assert trie.accept(9, [0, 0, 0, 2, 4, 0]) == ([3, 4], [9, 2, 4])
+    assert trie.accept(4, greedy) == ([], [4])  # no branch starts with the greedy token
+    # the cache entries of the nodes off the accepted path are masked out (padding beyond them too)
+    node_mask = torch.ones(8, dtype=torch.long)
+    assert _verify(trie, 6, greedy, node_mask) == (2, [6, 8, 3])
+    assert node_mask.tolist() == [1, 0, 0, 0, 0, 1, 0, 0]

@@ -261,6 +261,13 @@ class Params:
             raise ParamsError(f"model.num_query_tokens must be at least 1, got {m.num_query_tokens}")
         if m.qformer.question_aware and not m.sequence_encoder:
             raise ParamsError("model.qformer.question_aware=true needs model.sequence_encoder=true")
+        if m.qformer.frame_offsets < 0:
+            raise ParamsError(f"model.qformer.frame_offsets must be 0 or more, got {m.qformer.frame_offsets}")
+        if m.qformer.frame_offsets and not (m.qformer.question_aware and m.qformer.layers >= 2):
+            raise ParamsError(
+                "model.qformer.frame_offsets > 0 reads its weights off the question and acts from the second "
+                "layer on: it needs model.qformer.question_aware=true and model.qformer.layers >= 2"
+            )
         if m.graph_dim % m.qformer.heads or m.graph_dim % 2:
             raise ParamsError(f"model.graph_dim={m.graph_dim} must be even and divisible by qformer.heads")
         if m.gnn.hidden_dim % m.gnn.heads:

@@ -37,6 +37,7 @@ class QFormerConfig:
     ffn_mult: int
     dropout: float
     question_aware: bool  # add the question's embedding to the queries (the paper: false)
+    frame_offsets: int  # later layers also attend W frames before / after what the layer before found (0: the paper)
 
 
 @dataclass

@@ -66,6 +66,7 @@ class GraphPath(nn.Module):
                 ffn_mult=q.ffn_mult,
                 dropout=q.dropout,
                 question_dim=question_dim if q.question_aware else None,
+                frame_offsets=q.frame_offsets,
             )
             if config.sequence_encoder
             else None

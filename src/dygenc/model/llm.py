@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -183,11 +183,11 @@ def prefill(llm: nn.Module, embeds: Tensor, attention_mask: Tensor, drafts: list
         logits = llm.get_output_embeddings()(hidden[:, -1])
         return Prefix(logits, cache, mask, position[:, -1:], full)
 
-    trees = [draft_tree([], candidates, DRAFT_TOKENS, _share(rows)) for candidates in drafts]
+    tries = [draft_tree([], candidates, DRAFT_TOKENS, _share(rows)) for candidates in drafts]
     # the prompt is a chain of tokens (each continues the one before); the trie hangs off its last
-    parents = [list(range(-1, length - 1)) + [length + p if p >= 0 else length - 1 for p in tree[1]] for tree in trees]
-    ids, fed = _padded([tree[0] for tree in trees], pad=0, device=mask.device)
-    depth = _depths([tree[1] for tree in trees], ids.shape[1], mask.device)
+    parents = [list(range(-1, length - 1)) + [length + p if p >= 0 else length - 1 for p in t.parents] for t in tries]
+    ids, fed = _padded([trie.tokens for trie in tries], pad=0, device=mask.device)
+    depth = _depths([trie.parents for trie in tries], ids.shape[1], mask.device)
     fed = torch.cat([mask, fed], dim=1)
     hidden = llm.get_decoder()(
         inputs_embeds=torch.cat([embeds, llm.get_input_embeddings()(ids).to(embeds.dtype)], dim=1),
@@ -199,44 +199,59 @@ def prefill(llm: nn.Module, embeds: Tensor, attention_mask: Tensor, drafts: list
     logits = llm.get_output_embeddings()(hidden[:, length - 1])
     greedy = llm.get_output_embeddings()(hidden[:, length:].flatten(0, 1)).argmax(-1).view(rows, -1).tolist()
     accepted, advanced = [], []
-    for row, ((tokens, tree_parents), first) in enumerate(zip(trees, logits.argmax(-1).tolist())):
-        path, spelled = _accept(tokens, tree_parents, first, greedy[row])
-        keep = torch.zeros(fed.shape[1] - length, dtype=torch.long, device=mask.device)
-        keep[path] = 1
-        fed[row, length:] = keep
+    for row, (trie, first) in enumerate(zip(tries, logits.argmax(-1).tolist())):
+        nodes, spelled = _verify(trie, first, greedy[row], fed[row, length:])
         accepted.append(spelled)
-        advanced.append(len(path))
+        advanced.append(nodes)
     position = position[:, -1:] + torch.tensor(advanced, device=mask.device)[:, None]
     return Prefix(logits, cache, fed, position, False, accepted)
 
 
-def draft_tree(
-    generated: list[int], drafts: AnswerDrafts, limit: int, budget: int, longest: int = 3
-) -> tuple[list[int], list[int]]:
+@dataclass
+class DraftTrie:
+    """Draft continuations merged into one trie: node i holds ``tokens[i]`` and continues node
+    ``parents[i]`` (-1: the token the trie hangs off)."""
+
+    tokens: list[int] = field(default_factory=list)
+    parents: list[int] = field(default_factory=list)
+    children: dict[tuple[int, int], int] = field(default_factory=dict)  # (parent, token) -> node
+
+    def add(self, parent: int, token: int) -> int:
+        self.children[parent, token] = len(self.tokens)
+        self.tokens.append(token)
+        self.parents.append(parent)
+        return len(self.tokens) - 1
+
+    def accept(self, first: int, greedy: list[int]) -> tuple[list[int], list[int]]:
+        """Verification: from the root (whose greedy next token is ``first``) down the nodes whose
+        token is the greedy token of their parent (``greedy[i]``: the model's next token after node
+        i). -> (the path's nodes, the tokens accepted: the path's and the greedy one after)."""
+        path, node, token = [], -1, first
+        while (node, token) in self.children:
+            node = self.children[node, token]
+            path.append(node)
+            token = greedy[node]
+        return path, [self.tokens[i] for i in path] + [token]
+
+
+def draft_tree(generated: list[int], drafts: AnswerDrafts, limit: int, budget: int, longest: int = 3) -> DraftTrie:
     """Prompt-lookup drafting, several drafts at once: what follows the longest tail (at most
     ``longest`` tokens) of ``generated`` wherever it occurs in the token sequences the answer is
     likely to copy (labels, choices, and the phrases before a label, each then followed by every
     label: *th* -> *rew* + *book*), then every label and choice from its start, as the answer's
     first word or, once the answer has begun, after a space (a label after a word no draft holds).
     Each draft is cut at ``limit`` tokens; they are merged into one trie of at most ``budget`` nodes.
-
-    -> (tokens, parents): node i holds ``tokens[i]`` and continues node ``parents[i]`` (-1: the
-    last generated token).
     """
-    tokens: list[int] = []
-    parents: list[int] = []
-    node_of: dict[tuple[int, int], int] = {}
+    trie = DraftTrie()
     for sequence in _drafts(generated, drafts, longest):
         parent = -1
         for token in sequence[:limit]:
-            if (parent, token) not in node_of:
-                if len(tokens) == budget:
-                    return tokens, parents
-                node_of[parent, token] = len(tokens)
-                tokens.append(token)
-                parents.append(parent)
-            parent = node_of[parent, token]
-    return tokens, parents
+            if (parent, token) not in trie.children:
+                if len(trie.tokens) == budget:
+                    return trie
+                trie.add(parent, token)
+            parent = trie.children[parent, token]
+    return trie
 
 
 def _drafts(generated: list[int], drafts: AnswerDrafts, longest: int):
@@ -259,17 +274,14 @@ def _drafts(generated: list[int], drafts: AnswerDrafts, longest: int):
     yield from drafts.inner if generated else drafts.opening
 
 
-def _accept(tokens: list[int], parents: list[int], first: int, greedy: list[int]) -> tuple[list[int], list[int]]:
-    """Verification of a draft trie: from its root (whose greedy next token is ``first``) down the
-    nodes whose token is the greedy token of their parent (``greedy[i]``: the model's next token
-    after node i). -> (the path's nodes, the tokens accepted: the path's and the greedy one after)."""
-    child = {(p, t): i for i, (p, t) in enumerate(zip(parents, tokens))}
-    path, node, token = [], -1, first
-    while (node, token) in child:
-        node = child[node, token]
-        path.append(node)
-        token = greedy[node]
-    return path, [tokens[i] for i in path] + [token]
+def _verify(trie: DraftTrie, first: int, greedy: list[int], node_mask: Tensor) -> tuple[int, list[int]]:
+    """Accepts the path of ``trie`` that the greedy tokens spell (:meth:`DraftTrie.accept`) and masks
+    the cache entries of every other node out: ``node_mask`` [W] is the row's mask over the trie's
+    nodes, in node order (padding beyond them). -> (nodes accepted, tokens accepted)."""
+    path, tokens = trie.accept(first, greedy)
+    node_mask.zero_()
+    node_mask[path] = 1
+    return len(path), tokens
 
 
 def _share(rows: int) -> int:
@@ -372,17 +384,17 @@ def greedy_decode(
         # each row feeds its last token (the root) and its trie, whose node i is fed token i + 1; a
         # finished row goes on with pad_id (ignored), as generate's rows do
         share = _share(rows)  # finished rows are fed too: the width counts for every row
-        tries: list[tuple[list[int], list[int]]] = []
+        tries: list[DraftTrie] = []
         for row in range(rows):
             limit = max_new_tokens - len(out[row]) - 1
-            tries.append(draft_tree(out[row], drafts[row], limit, share) if trees and not done[row] else ([], []))
-        feeds = [[pad_id if done[row] else out[row][-1], *tokens] for row, (tokens, _) in enumerate(tries)]
+            tries.append(draft_tree(out[row], drafts[row], limit, share) if trees and not done[row] else DraftTrie())
+        feeds = [[pad_id if done[row] else out[row][-1], *trie.tokens] for row, trie in enumerate(tries)]
         ids, fed = _padded(feeds, pad_id, device)
         width = ids.shape[1]
-        depth = torch.cat([ids.new_zeros(rows, 1), _depths([p for _, p in tries], width - 1, device)], dim=1)
+        depth = torch.cat([ids.new_zeros(rows, 1), _depths([t.parents for t in tries], width - 1, device)], dim=1)
         positions = torch.tensor(position, device=device)[:, None] + 1 + depth
         if trees:
-            chains = [[-1, *(p + 1 for p in tree_parents)] for _, tree_parents in tries]
+            chains = [[-1, *(p + 1 for p in trie.parents)] for trie in tries]
             attention = _attention_mask(llm, _tree_mask(chains, fed, mask))
         else:
             masked = masked or not bool(fed.all())
@@ -392,12 +404,10 @@ def greedy_decode(
             input_ids=ids, attention_mask=attention, position_ids=positions, cache=cache, use_cache=True
         ).last_hidden_state  # [B, width, d]
         greedy = llm.get_output_embeddings()(hidden.flatten(0, 1)).argmax(-1).view(rows, width).tolist()
+        nodes_from = mask.shape[1] - width + 1  # the root (the row's last token) stays
         for row in range(rows):
-            path, accepted[row] = _accept(*tries[row], greedy[row][0], greedy[row][1:])
-            position[row] += 1 + len(path)
-            kept = torch.zeros(width, dtype=torch.long, device=device)
-            kept[[0, *(i + 1 for i in path)]] = 1
-            mask[row, -width:] *= kept
+            nodes, accepted[row] = _verify(tries[row], greedy[row][0], greedy[row][1:], mask[row, nodes_from:])
+            position[row] += 1 + nodes
     width = max(len(o) for o in out)
     return torch.tensor([o + [pad_id] * (width - len(o)) for o in out], device=device)
 

@@ -7,6 +7,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
+# Attention weights are at most 1: the gain lets Adam's small steps reach a bias that can outweigh
+# the content logits within one stage-1 run.
+OFFSET_GAIN = 10.0
+
 
 @dataclass
 class QFormerOutput:
@@ -39,16 +43,23 @@ class QFormerLayer(nn.Module):
         for linear in (self.ffn[0], self.ffn[3]):
             linear.reset_parameters()
 
-    def forward(self, queries: Tensor, memory: Tensor, padding_mask: Tensor, need_weights: bool = False):
-        """queries: [B, k, d], memory: [B, m, d], padding_mask: [B, m] (True = padding)
-        -> ([B, k, d], cross-attention weights [B, heads, k, m] or None)."""
+    def forward(
+        self, queries: Tensor, memory: Tensor, padding_mask: Tensor, bias: Tensor | None = None, need_weights: bool = False
+    ):
+        """queries: [B, k, d], memory: [B, m, d], padding_mask: [B, m] (True = padding), bias: [B, heads,
+        k, m] added to the cross-attention logits -> ([B, k, d], cross-attention weights [B, heads, k, m]
+        or None)."""
         q = self.norm_self(queries)
         queries = queries + self.dropout(self.self_attn(q, q, q, need_weights=False)[0])
+        mask = None
+        if bias is not None:  # one float mask for both (PyTorch deprecates mixing a bool and a float mask)
+            mask = bias.masked_fill(padding_mask[:, None, None, :], float("-inf")).flatten(0, 1)
         attended, weights = self.cross_attn(
             self.norm_query(queries),
             self.norm_memory(memory),
             self.norm_memory(memory),
-            key_padding_mask=padding_mask,
+            key_padding_mask=None if mask is not None else padding_mask,
+            attn_mask=mask,
             need_weights=need_weights,
             average_attn_weights=False,
         )
@@ -62,6 +73,13 @@ class QFormer(nn.Module):
 
     With ``question_dim`` set, the question's text embedding is projected and added to every query
     (question-aware queries, as in InstructBLIP), so the queries look for what the question asks.
+
+    With ``frame_offsets`` W > 0 (needs ``question_dim``), each layer after the first also attends
+    relative to what the same head attended in the layer before: its logit for frame j gains
+    sum_d w_d * a_{j-d} over d = -W..W, a being the previous layer's attention of that head and w
+    read off the question. "What happened after X?" then takes two lookups in two layers: find X,
+    then the frame after it, which a query that only compares contents with times cannot express.
+    The weights start at zero (the paper's Q-Former).
     """
 
     def __init__(
@@ -74,10 +92,19 @@ class QFormer(nn.Module):
         ffn_mult: int,
         dropout: float,
         question_dim: int | None = None,
+        frame_offsets: int = 0,
     ) -> None:
         super().__init__()
+        if frame_offsets and not question_dim:
+            raise ValueError("frame offsets are read off the question: pass question_dim")
+        self.heads = heads
+        self.frame_offsets = frame_offsets
         self.queries = nn.Parameter(torch.empty(1, num_queries, dim))
         self.question_proj = nn.Linear(question_dim, dim) if question_dim else None
+        # per later layer and head, one weight per offset -W..W
+        self.offset_proj = (
+            nn.Linear(question_dim, (layers - 1) * heads * (2 * frame_offsets + 1)) if frame_offsets else None
+        )
         self.layers = nn.ModuleList(
             QFormerLayer(dim=dim, heads=heads, ffn_mult=ffn_mult, dropout=dropout) for _ in range(layers)
         )
@@ -88,6 +115,9 @@ class QFormer(nn.Module):
         nn.init.normal_(self.queries, std=0.02)
         if self.question_proj is not None:
             self.question_proj.reset_parameters()
+        if self.offset_proj is not None:
+            nn.init.zeros_(self.offset_proj.weight)
+            nn.init.zeros_(self.offset_proj.bias)
         for layer in self.layers:
             layer.reset_parameters()
         self.norm.reset_parameters()
@@ -102,9 +132,26 @@ class QFormer(nn.Module):
             if question is None:
                 raise ValueError("this Q-Former is question-aware: pass the question embedding")
             queries = queries + self.question_proj(question).unsqueeze(1)
-        attention = []
-        for layer in self.layers:
-            queries, weights = layer(queries, tokens, padding_mask, need_weights=return_attention)
+        offsets = None
+        if self.offset_proj is not None:  # [layers - 1, B, heads, 2W + 1]
+            offsets = OFFSET_GAIN * self.offset_proj(question).view(tokens.shape[0], len(self.layers) - 1, self.heads, -1)
+            offsets = offsets.transpose(0, 1)
+        attention, weights = [], None
+        for i, layer in enumerate(self.layers):
+            bias = self._relative_bias(weights, offsets[i - 1]) if offsets is not None and i else None
+            queries, weights = layer(queries, tokens, padding_mask, bias, need_weights=return_attention or offsets is not None)
             if return_attention:
                 attention.append(weights)
         return QFormerOutput(self.norm(queries), attention)
+
+    def _relative_bias(self, attention: Tensor, weights: Tensor) -> Tensor:
+        """attention: [B, heads, k, m] of the layer before, weights: [B, heads, 2W + 1]
+        -> [B, heads, k, m] logit bias: sum_d weights[d] * attention shifted d frames later."""
+        w, m = self.frame_offsets, attention.shape[-1]
+        shifted = torch.stack(
+            [nn.functional.pad(attention, (d, 0))[..., :m] if d >= 0 else nn.functional.pad(attention, (0, -d))[..., -m:]
+             for d in range(-w, w + 1)],
+            dim=-1,
+        )  # [B, heads, k, m, 2W + 1]: entry j of offset d is attention[j - d]
+        return torch.einsum("bhkmd,bhd->bhkm", shifted, weights)
+
