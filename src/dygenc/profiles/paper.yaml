@@ -1,7 +1,7 @@
 # The paper's architecture and recipe (DyGEnc, Sec. III and IV-C), as an overlay of params.yaml:
 #   dygenc grid run profiles   (the grids read it; dvc exp run -S each key to run it by hand)
-# No stage 1, question-agnostic Q-Former queries, mean pooling, an MLP projector, the encoder of the
-# authors' code (3 layers of 384), one learning rate of 2e-5, one warm-up epoch and 5 epochs with
+# No stage 1, question-agnostic Q-Former queries without frame offsets, mean pooling, an MLP
+# projector, the encoder of the authors' code (3 layers of 384), one learning rate of 2e-5, one warm-up epoch and 5 epochs with
 # early stopping after 2 epochs without improvement, whole epochs, answers as generated (no grounding).
 model:
   graph_dim: 384
@@ -12,6 +12,7 @@ model:
     pooling: mean
   qformer:
     question_aware: false
+    frame_offsets: 0
 align:
   enabled: false
 train:
