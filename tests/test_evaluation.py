@@ -37,6 +37,17 @@ def test_star_table_by_type_and_question_weighted_average():
     assert table["Feasibility"] == 0.0 and table["Average"] == pytest.approx(3 / 6)
 
 
+def test_template_tables_split_the_types_by_star_question_template():
+    from dygenc.evaluation.metrics import template_tables
+
+    rows = records([("door", "door", "Sequence", {}), ("bed", "sofa", "Sequence", {}), ("cup", "cup", "Interaction", {})])
+    for row, question_id in zip(rows, ["Sequence_T1_1", "Sequence_T3_7", "Interaction_T1_2"]):
+        row["question_id"] = question_id
+    table = template_tables(rows)
+    assert table["accuracy"] == {"Interaction_T1": 1.0, "Sequence_T1": 1.0, "Sequence_T3": 0.0}
+    assert template_tables([{**r, "question_id": "q1"} for r in rows]) == {}  # ids that name no template
+
+
 def test_agqa_table_counts_a_question_in_every_category_it_lists():
     rows = records(
         [
@@ -167,6 +178,7 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
         assert four <= set(block["metrics"]) and four <= set(block["shuffled_graphs"]["metrics"])
         assert set(block["by_type"]) == four and set(block["shuffled_graphs"]["by_type"]) == four
         assert set(block["by_type"]["accuracy"]) >= {"Average"}
+        assert set(block["by_template"]) == {"accuracy", "multiple_choice_accuracy"}
         assert block["chance_multiple_choice"] == pytest.approx(0.25)  # four choices a question
     assert test["n_questions"] == 24 and val["n_questions"] == 24 and test["question_set"] != val["question_set"]
     assert test["llm_input_tokens"]["graph"] == 2 + 2  # k soft tokens + <graph> and </graph>

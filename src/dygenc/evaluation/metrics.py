@@ -17,6 +17,7 @@ lists. Per record (:func:`mark`):
 
 from __future__ import annotations
 
+import re
 from collections import defaultdict
 from collections.abc import Iterable
 from pathlib import Path
@@ -36,6 +37,8 @@ AGQA_REASONING = (
 )
 AGQA_GROUPS = ("global", "semantic", "structural", "ans_type")
 METRICS_DIR = Path(__file__).resolve().parent / "metrics"
+# STAR's question ids name their template: Sequence_T3_2101 -> Sequence_T3
+STAR_TEMPLATE = re.compile(r"^((?:%s)_T\d+)_" % "|".join(STAR_TYPES))
 
 
 # metric -> the record field it averages
@@ -124,6 +127,24 @@ def metric_means(records: list[dict]) -> dict[str, float]:
 def tables(records: list[dict]) -> dict[str, dict]:
     """Each metric per question type (or AGQA category)."""
     return {name: accuracy_by_type(records, key) for name, key in METRICS.items() if any(key in r for r in records)}
+
+
+def _template(record: dict) -> list[str]:
+    found = STAR_TEMPLATE.match(record.get("question_id", ""))
+    return [found[1]] if found else []
+
+
+def template_tables(records: list[dict]) -> dict[str, dict[str, float]]:
+    """Accuracy and multiple-choice accuracy per STAR question template ({} for data without them):
+    a type mixes templates of very different difficulty (Sequence's *Which object did the person
+    hold after ...?* names the answer's verb, *What happened after ...?* does not)."""
+    if not any(_template(r) for r in records):
+        return {}
+    return {
+        name: accuracy_by(records, _template, METRICS[name])
+        for name in ("accuracy", "multiple_choice_accuracy")
+        if any(METRICS[name] in r for r in records)
+    }
 
 
 def text_metrics(predictions: list[str], references: list[str], bertscore_model: str) -> dict[str, float]:

@@ -25,7 +25,7 @@ from dygenc.data.embeddings import Embedder, LabelTable
 from dygenc.data.graphs import episode_labels
 from dygenc.data.prompts import PromptBuilder
 from dygenc.data.shards import QuestionSample, QuestionStream, split_dirs
-from dygenc.evaluation.metrics import METRICS, mark, metric_means, tables, text_metrics
+from dygenc.evaluation.metrics import METRICS, mark, metric_means, tables, template_tables, text_metrics
 from dygenc.grounding import Grounder
 from dygenc.io import atomic_dir, atomic_file, write_json
 from dygenc.model.checkpoint import load_model
@@ -143,7 +143,8 @@ def question_set(samples: list[QuestionSample]) -> str:
 
 
 def scores(records: list[dict]) -> dict:
-    return {"metrics": metric_means(records), "by_type": tables(records)}
+    by_template = template_tables(records)
+    return {"metrics": metric_means(records), "by_type": tables(records), **({"by_template": by_template} if by_template else {})}
 
 
 def run(
