@@ -16,17 +16,12 @@ from collections import defaultdict
 
 import torch
 import torch.nn.functional as F
+from trained_model import add_arguments, graph_vote, load
 
-from dygenc.data.batch import Collator
 from dygenc.data.datamodule import batches
-from dygenc.data.embeddings import LabelTable
-from dygenc.data.prompts import PromptBuilder
 from dygenc.data.shards import QuestionStream
 from dygenc.io import write_json
-from dygenc.model.checkpoint import load_model
 from dygenc.model.llm import continuation_logprobs
-from dygenc.params import load_params
-from dygenc.precision import inference_autocast
 
 ALPHAS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5)
 WEIGHTS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)
@@ -37,8 +32,7 @@ def split_scores(model, collate, shards: str, split: str, temperature: float, au
     hits: dict[str, dict[str, list[bool]]] = defaultdict(lambda: defaultdict(list))
     for batch in batches(list(QuestionStream(f"{shards}/{split}")), collate, 32):
         with torch.no_grad(), autocast():
-            pooled = model.graph_path(batch.graphs, batch.question_emb).tokens
-            vote = F.normalize(model.projector.inner(pooled).float().mean(1), dim=-1)  # [B, D]
+            vote = graph_vote(model, batch)  # [B, D]
             logp = continuation_logprobs(model._base, model.prefill(batch), batch.choice_tokens).float()
         length = batch.choice_tokens.attention_mask.sum(1).float()
         cosine = vote @ F.normalize(batch.candidate_emb.float(), dim=-1).T / temperature  # [B, C]
@@ -60,21 +54,13 @@ def split_scores(model, collate, shards: str, split: str, temperature: float, au
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="artifacts/model")
-    parser.add_argument("--params", default="params.yaml")
-    parser.add_argument("--shards", default="artifacts/shards")
-    parser.add_argument("--embeddings", default="artifacts/embeddings")
+    add_arguments(parser)
     parser.add_argument("--out", default="benchmarks/results/choice_scoring.json")
     args = parser.parse_args()
-    params = load_params(args.params)
-    model, tokenizer, _ = load_model(args.model, params.runtime.attn_implementation, params.runtime.merge_lora)
-    autocast = inference_autocast(model, params.runtime.precision)
-    prompts = PromptBuilder(tokenizer, model.config.system_prompt)
-    collate = Collator(
-        LabelTable.load(args.embeddings), model.config, params.runtime.max_graphs, prompts, ("prompt", "choices")
-    )
+    trained = load(args, ("prompt", "choices"))
+    temperature = trained.params.align.temperature
     result = {
-        split: split_scores(model, collate, args.shards, split, params.align.temperature, autocast)
+        split: split_scores(trained.model, trained.collate, args.shards, split, temperature, trained.autocast)
         for split in ("val", "test")
     }
     best = {

@@ -1,0 +1,122 @@
+"""The graph path as a pointer over the episode's own labels, beside the LLM's answers: how much of
+an open-ended answer the graph path alone could name, on the in-vocabulary and open-vocabulary
+splits.
+
+The graph path of a model with an ``aligned`` projector ends in the text encoder's space (the
+stage-1 head): its unit vector per question is compared by cosine with candidate answers built from
+the episode, embedded by the same text encoder. Rows, open-ended accuracy by the evaluation's rule:
+
+- ``llm``: the answers ``evaluate`` wrote (``artifacts/eval/predictions.jsonl``, grounded as
+  ``grounding`` says);
+- ``object by graph, w``: an answer that names no label of its episode keeps its leading words and
+  takes the label that maximizes (cosine of the answer's final words with the label) + w x (cosine of
+  the graph vector with the leading words + label): grounding with the graph path's vote;
+- ``answer by graph``: the graph path alone, the nearest of the episode's labels and of every
+  training answer phrase (``answer_phrases`` of the model) followed by each label; its verbs are the
+  training verbs, so it cannot name an unseen one.
+
+Prints each row per split (and per STAR template where a row differs), writes them as JSON to
+``--out``. Run from the repository root after ``make demo``:
+
+    .venv/bin/python benchmarks/graph_pointer.py [--model artifacts/model] [--out benchmarks/results/graph_pointer.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+
+import numpy as np
+import torch
+from trained_model import add_arguments, graph_vote, load
+
+from dygenc.data.datamodule import batches
+from dygenc.data.embeddings import Embedder
+from dygenc.data.graphs import answer_matches, episode_labels, normalize_answer
+from dygenc.data.shards import QuestionStream
+from dygenc.evaluation.metrics import STAR_TEMPLATE
+from dygenc.grounding import object_slots
+from dygenc.io import write_json
+
+WEIGHTS = (0.5, 1.0, 2.0, 100.0)
+
+
+def unit(vectors: np.ndarray) -> np.ndarray:
+    return vectors / np.maximum(np.linalg.norm(vectors, axis=-1, keepdims=True), 1e-12)
+
+
+def graph_vectors(trained, samples) -> np.ndarray:
+    """[Q, text dim] each question's graph vote (unit length)."""
+    out = []
+    for batch in batches(samples, trained.collate, 32):
+        with torch.no_grad(), trained.autocast():
+            out.append(graph_vote(trained.model, batch).numpy())
+    return np.concatenate(out)
+
+
+def pointed(generated: str, labels: list[str], vector: np.ndarray, embed, weight: float) -> str:
+    """The answer with its object chosen by text similarity plus ``weight`` x the graph path's vote."""
+    said = f" {normalize_answer(generated)} "
+    if any(f" {normalize_answer(label)} " in said for label in labels):
+        return generated
+    runs = object_slots(generated)
+    if not runs or not labels:
+        return generated
+    candidates = [(before, run, label) for before, run in runs for label in labels]
+    texts = list(dict.fromkeys([run for _, run in runs] + labels + [f"{b} {label}".strip() for b, _, label in candidates]))
+    vectors = dict(zip(texts, unit(embed(texts))))
+    before, _, label = max(
+        candidates,
+        key=lambda c: vectors[c[1]] @ vectors[c[2]] + weight * (vectors[f"{c[0]} {c[2]}".strip()] @ vector),
+    )
+    return f"{before} {label}".strip()
+
+
+def split_rows(trained, embed, split: str, shards: str, predictions: dict) -> dict:
+    samples = list(QuestionStream(f"{shards}/{split}"))
+    vectors = graph_vectors(trained, samples)
+    phrases = trained.config.get("answer_phrases", [])
+    hits: dict[str, dict[str, list[bool]]] = defaultdict(lambda: defaultdict(list))
+    for sample, vector in zip(samples, vectors):
+        record = predictions[split, sample.question.question_id]
+        labels = episode_labels(sample.frames)
+        answers = {"llm": record["prediction"]}
+        for weight in WEIGHTS:
+            answers[f"object by graph, w {weight}"] = pointed(record["generated"], labels, vector, embed, weight)
+        candidates = labels + [f"{phrase} {label}" for phrase in phrases for label in labels]
+        if candidates:
+            answers["answer by graph"] = candidates[int(np.argmax(unit(embed(candidates)) @ vector))]
+        template = STAR_TEMPLATE.match(sample.question.question_id)
+        for name, answer in answers.items():
+            correct = answer_matches(answer, record["answer"])
+            hits[name]["all"].append(correct)
+            if template:
+                hits[name][template[1]].append(correct)
+    return {name: {k: sum(v) / len(v) for k, v in sorted(by.items())} for name, by in hits.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    parser.add_argument("--predictions", default="artifacts/eval/predictions.jsonl")
+    parser.add_argument("--out", default="benchmarks/results/graph_pointer.json")
+    args = parser.parse_args()
+    trained = load(args, ("prompt",))
+    embed = Embedder(trained.config["text_encoder"], trained.config["text_encoder_dtype"]).embed
+    with open(args.predictions, encoding="utf-8") as lines:
+        predictions = {(r["split"], r["question_id"]): r for r in map(json.loads, lines)}
+    splits = list(dict.fromkeys(split for split, _ in predictions))
+    result = {s: split_rows(trained, embed, s, args.shards, predictions) for s in splits}
+    print(f"{'row':<28}" + "".join(f"{s:>20}" for s in splits))
+    for name in result[splits[0]]:
+        print(f"{name:<28}" + "".join(f"{result[s][name]['all']:>20.3f}" for s in splits))
+    sequence = sorted(k for k in result[splits[0]]["llm"] if k.startswith("Sequence"))
+    for name in result[splits[0]]:
+        print(f"{name:<28} {splits[0]} " + ", ".join(f"{k} {result[splits[0]][name][k]:.2f}" for k in sequence))
+    write_json(args.out, {"model": args.model, "splits": result})
+    print(f"written to {args.out}")
+
+
+if __name__ == "__main__":
+    main()
