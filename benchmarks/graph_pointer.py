@@ -64,7 +64,9 @@ def pointed(generated: str, labels: list[str], vector: np.ndarray, embed, weight
     if not runs or not labels:
         return generated
     candidates = [(before, run, label) for before, run in runs for label in labels]
-    texts = list(dict.fromkeys([run for _, run in runs] + labels + [f"{b} {label}".strip() for b, _, label in candidates]))
+    texts = list(
+        dict.fromkeys([run for _, run in runs] + labels + [f"{b} {label}".strip() for b, _, label in candidates])
+    )
     vectors = dict(zip(texts, unit(embed(texts))))
     before, _, label = max(
         candidates,

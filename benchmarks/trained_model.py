@@ -40,7 +40,9 @@ def load(args: argparse.Namespace, layouts: tuple[str, ...]) -> Trained:
     params = load_params(args.params)
     model, tokenizer, config = load_model(args.model, params.runtime.attn_implementation, params.runtime.merge_lora)
     if model.projector is None or model.projector.kind != "aligned":
-        raise SystemExit(f"{args.model}: the graph path's vote needs model.projector=aligned (a graph path ending in text space)")
+        raise SystemExit(
+            f"{args.model}: the graph path's vote needs model.projector=aligned (a graph path ending in text space)"
+        )
     prompts = PromptBuilder(tokenizer, model.config.system_prompt)
     collate = Collator(LabelTable.load(args.embeddings), model.config, params.runtime.max_graphs, prompts, layouts)
     return Trained(params, model, config, collate, inference_autocast(model, params.runtime.precision))

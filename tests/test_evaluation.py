@@ -40,7 +40,9 @@ def test_star_table_by_type_and_question_weighted_average():
 def test_template_tables_split_the_types_by_star_question_template():
     from dygenc.evaluation.metrics import template_tables
 
-    rows = records([("door", "door", "Sequence", {}), ("bed", "sofa", "Sequence", {}), ("cup", "cup", "Interaction", {})])
+    rows = records(
+        [("door", "door", "Sequence", {}), ("bed", "sofa", "Sequence", {}), ("cup", "cup", "Interaction", {})]
+    )
     for row, question_id in zip(rows, ["Sequence_T1_1", "Sequence_T3_7", "Interaction_T1_2"]):
         row["question_id"] = question_id
     table = template_tables(rows)

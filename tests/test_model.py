@@ -101,7 +101,9 @@ def test_frame_offsets_attend_relative_to_what_the_layer_before_found():
     offsets = QFormer(**kwargs, frame_offsets=2).eval()
     offsets.load_state_dict(plain.state_dict(), strict=False)
     # zero offset weights at the start: exactly the paper's Q-Former
-    assert torch.allclose(plain(tokens, padding, question).queries, offsets(tokens, padding, question).queries, atol=1e-6)
+    assert torch.allclose(
+        plain(tokens, padding, question).queries, offsets(tokens, padding, question).queries, atol=1e-6
+    )
 
     # a weight on offset +1 only: layer 2 leans on the frame right after each frame layer 1 attended
     with torch.no_grad():

@@ -38,7 +38,7 @@ AGQA_REASONING = (
 AGQA_GROUPS = ("global", "semantic", "structural", "ans_type")
 METRICS_DIR = Path(__file__).resolve().parent / "metrics"
 # STAR's question ids name their template: Sequence_T3_2101 -> Sequence_T3
-STAR_TEMPLATE = re.compile(r"^((?:%s)_T\d+)_" % "|".join(STAR_TYPES))
+STAR_TEMPLATE = re.compile(rf"^((?:{'|'.join(STAR_TYPES)})_T\d+)_")
 
 
 # metric -> the record field it averages

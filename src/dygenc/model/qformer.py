@@ -44,7 +44,12 @@ class QFormerLayer(nn.Module):
             linear.reset_parameters()
 
     def forward(
-        self, queries: Tensor, memory: Tensor, padding_mask: Tensor, bias: Tensor | None = None, need_weights: bool = False
+        self,
+        queries: Tensor,
+        memory: Tensor,
+        padding_mask: Tensor,
+        bias: Tensor | None = None,
+        need_weights: bool = False,
     ):
         """queries: [B, k, d], memory: [B, m, d], padding_mask: [B, m] (True = padding), bias: [B, heads,
         k, m] added to the cross-attention logits -> ([B, k, d], cross-attention weights [B, heads, k, m]
@@ -134,12 +139,16 @@ class QFormer(nn.Module):
             queries = queries + self.question_proj(question).unsqueeze(1)
         offsets = None
         if self.offset_proj is not None:  # [layers - 1, B, heads, 2W + 1]
-            offsets = OFFSET_GAIN * self.offset_proj(question).view(tokens.shape[0], len(self.layers) - 1, self.heads, -1)
+            offsets = OFFSET_GAIN * self.offset_proj(question).view(
+                tokens.shape[0], len(self.layers) - 1, self.heads, -1
+            )
             offsets = offsets.transpose(0, 1)
         attention, weights = [], None
         for i, layer in enumerate(self.layers):
             bias = self._relative_bias(weights, offsets[i - 1]) if offsets is not None and i else None
-            queries, weights = layer(queries, tokens, padding_mask, bias, need_weights=return_attention or offsets is not None)
+            queries, weights = layer(
+                queries, tokens, padding_mask, bias, need_weights=return_attention or offsets is not None
+            )
             if return_attention:
                 attention.append(weights)
         return QFormerOutput(self.norm(queries), attention)
@@ -149,9 +158,12 @@ class QFormer(nn.Module):
         -> [B, heads, k, m] logit bias: sum_d weights[d] * attention shifted d frames later."""
         w, m = self.frame_offsets, attention.shape[-1]
         shifted = torch.stack(
-            [nn.functional.pad(attention, (d, 0))[..., :m] if d >= 0 else nn.functional.pad(attention, (0, -d))[..., -m:]
-             for d in range(-w, w + 1)],
+            [
+                nn.functional.pad(attention, (d, 0))[..., :m]
+                if d >= 0
+                else nn.functional.pad(attention, (0, -d))[..., -m:]
+                for d in range(-w, w + 1)
+            ],
             dim=-1,
         )  # [B, heads, k, m, 2W + 1]: entry j of offset d is attention[j - d]
         return torch.einsum("bhkmd,bhd->bhkm", shifted, weights)
-

@@ -144,7 +144,11 @@ def question_set(samples: list[QuestionSample]) -> str:
 
 def scores(records: list[dict]) -> dict:
     by_template = template_tables(records)
-    return {"metrics": metric_means(records), "by_type": tables(records), **({"by_template": by_template} if by_template else {})}
+    return {
+        "metrics": metric_means(records),
+        "by_type": tables(records),
+        **({"by_template": by_template} if by_template else {}),
+    }
 
 
 def run(
