@@ -150,7 +150,7 @@ def test_open_vocabulary_table_shows_each_split_and_the_llm_tokens(store, capsys
 def test_grid_table_of_a_grid_without_runs_has_the_header_only(store, capsys):
     assert main(["--params", str(store["params"]), "grid", "table", "learning"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines == ["**Grid learning (8 variants)**", "", TABLE_HEADER, "|---|---|---|---|---|---|---|---|---|"]
+    assert lines == ["**Grid learning (9 variants)**", "", TABLE_HEADER, "|---|---|---|---|---|---|---|---|---|"]
 
 
 @pytest.mark.parametrize("base_name", ["paper profile", "project"])
@@ -176,6 +176,7 @@ def test_grids_hold_the_papers_variants():
             "no stage 1",
             "mlp projector",
             "question-agnostic queries",
+            "no frame offsets",
             "mean pooling",
             "questions one by one",
             "no grounding",
@@ -186,6 +187,7 @@ def test_grids_hold_the_papers_variants():
     }
     paper = variant_params(load_params(PROJECT_PARAMS), GRIDS["profiles"]["paper"])
     assert (paper.align.enabled, paper.model.qformer.question_aware, paper.model.gnn.pooling) == (False, False, "mean")
+    assert paper.model.qformer.frame_offsets == 0
     assert (paper.model.projector, paper.train.lr, paper.train.graph_lr, paper.train.projector_lr) == (
         "mlp",
         2e-5,

@@ -107,6 +107,7 @@ PARAMS = project_params(
         "model.qformer.ffn_mult": 2,
         "model.qformer.dropout": 0.1,
         "model.qformer.question_aware": True,
+        "model.qformer.frame_offsets": 0,  # each question reads a relation of its frames, none relative to another
         "align.enabled": True,
         "align.lr": 2e-3,
         "align.weight_decay": 0.01,

@@ -307,10 +307,10 @@ def test_learning_switches_build_their_modules_and_off_is_the_paper(tiny_params,
         data,
         projector="mlp",
         gnn=dataclasses.replace(gnn, pooling="mean"),
-        qformer=dataclasses.replace(qformer, question_aware=False),
+        qformer=dataclasses.replace(qformer, question_aware=False, frame_offsets=0),
     )
     path = paper.graph_path
-    assert path.encoder.pool is None and path.context is None
+    assert path.encoder.pool is None and path.context is None and path.sequence_encoder.offset_proj is None
     with_context, _ = model_for(tiny_params, data, frame_context=2)
     assert len(with_context.graph_path.context.after) == 2
     asking = dataclasses.replace(gnn, pooling="question")
@@ -326,10 +326,12 @@ def test_learning_switches_build_their_modules_and_off_is_the_paper(tiny_params,
         data,
         projector="aligned",
         gnn=dataclasses.replace(gnn, pooling="attention"),
-        qformer=dataclasses.replace(qformer, question_aware=True),
+        qformer=dataclasses.replace(qformer, question_aware=True, frame_offsets=2),
     )
     path = switched.graph_path
     assert isinstance(path.encoder.pool, AttentionalAggregation)
+    # one weight per later layer, head and offset -2..2, read off the question
+    assert path.sequence_encoder.offset_proj.out_features == (qformer.layers - 1) * qformer.heads * 5
     assert path.sequence_encoder.question_proj.in_features == data.table.dim
     assert switched.projector.kind == "aligned" and switched.projector.inner.out_features == data.table.dim
 
