@@ -313,6 +313,18 @@ def test_temporal_encoding_without_a_graph_encoder_is_refused_naming_the_valid_s
         variant_params(base, {"model.temporal": "rope"})
 
 
+def test_frame_offsets_without_question_aware_queries_or_a_second_layer_are_refused():
+    base = load_params(PROJECT_PARAMS)
+    needs = "it needs model.qformer.question_aware=true and model.qformer.layers >= 2"
+    with pytest.raises(ParamsError, match=needs):
+        variant_params(base, {"model.qformer.question_aware": False})
+    with pytest.raises(ParamsError, match=needs):
+        variant_params(base, {"model.qformer.layers": 1})
+    with pytest.raises(ParamsError, match="model.qformer.frame_offsets must be 0 or more, got -1"):
+        variant_params(base, {"model.qformer.frame_offsets": -1})
+    assert variant_params(base, {"model.qformer.question_aware": False, "model.qformer.frame_offsets": 0})
+
+
 @pytest.fixture
 def dvc_envs() -> list[dict]:
     return []
