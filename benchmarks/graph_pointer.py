@@ -33,10 +33,10 @@ from trained_model import add_arguments, graph_vote, load
 
 from dygenc.data.datamodule import batches
 from dygenc.data.embeddings import Embedder
-from dygenc.data.graphs import answer_matches, episode_labels, normalize_answer
+from dygenc.data.graphs import answer_matches, episode_labels
 from dygenc.data.shards import QuestionStream
 from dygenc.evaluation.metrics import STAR_TEMPLATE
-from dygenc.grounding import object_slots
+from dygenc.grounding import Grounder, object_slots
 from dygenc.io import write_json
 
 WEIGHTS = (0.5, 1.0, 2.0, 100.0)
@@ -55,38 +55,36 @@ def graph_vectors(trained, samples) -> np.ndarray:
     return np.concatenate(out)
 
 
-def pointed(generated: str, labels: list[str], vector: np.ndarray, embed, weight: float) -> str:
-    """The answer with its object chosen by text similarity plus ``weight`` x the graph path's vote."""
-    said = f" {normalize_answer(generated)} "
-    if any(f" {normalize_answer(label)} " in said for label in labels):
-        return generated
+def pointed(generated: str, labels: list[str], vector: np.ndarray, embed, named: bool) -> dict[float, str]:
+    """Per weight w of :data:`WEIGHTS`, the answer with its object chosen by text similarity plus w x
+    the graph path's vote; an answer that ``named`` a label of its episode stays as it is."""
     runs = object_slots(generated)
-    if not runs or not labels:
-        return generated
+    if named or not runs or not labels:
+        return dict.fromkeys(WEIGHTS, generated)
     candidates = [(before, run, label) for before, run in runs for label in labels]
-    texts = list(
-        dict.fromkeys([run for _, run in runs] + labels + [f"{b} {label}".strip() for b, _, label in candidates])
-    )
+    answers = [f"{before} {label}".strip() for before, _, label in candidates]
+    texts = list(dict.fromkeys([run for _, run in runs] + labels + answers))
     vectors = dict(zip(texts, unit(embed(texts))))
-    before, _, label = max(
-        candidates,
-        key=lambda c: vectors[c[1]] @ vectors[c[2]] + weight * (vectors[f"{c[0]} {c[2]}".strip()] @ vector),
-    )
-    return f"{before} {label}".strip()
+    text = np.array([vectors[run] @ vectors[label] for _, run, label in candidates])
+    graph = np.array([vectors[answer] @ vector for answer in answers])
+    return {weight: answers[int(np.argmax(text + weight * graph))] for weight in WEIGHTS}
 
 
-def split_rows(trained, embed, split: str, shards: str, predictions: dict) -> dict:
+def split_rows(trained, grounder: Grounder, split: str, shards: str, predictions: dict) -> dict:
     samples = list(QuestionStream(f"{shards}/{split}"))
     vectors = graph_vectors(trained, samples)
     phrases = trained.config.get("answer_phrases", [])
+    embed = grounder.embedder.embed
+    records = [predictions[split, sample.question.question_id] for sample in samples]
+    labels = [episode_labels(sample.frames) for sample in samples]
+    matches = grounder.match([r["generated"] for r in records], labels)
     hits: dict[str, dict[str, list[bool]]] = defaultdict(lambda: defaultdict(list))
-    for sample, vector in zip(samples, vectors):
-        record = predictions[split, sample.question.question_id]
-        labels = episode_labels(sample.frames)
+    for sample, record, episode, match, vector in zip(samples, records, labels, matches, vectors):
         answers = {"llm": record["prediction"]}
-        for weight in WEIGHTS:
-            answers[f"object by graph, w {weight}"] = pointed(record["generated"], labels, vector, embed, weight)
-        candidates = labels + [f"{phrase} {label}" for phrase in phrases for label in labels]
+        named = match is not None and match.exact
+        for weight, answer in pointed(record["generated"], episode, vector, embed, named).items():
+            answers[f"object by graph, w {weight}"] = answer
+        candidates = episode + [f"{phrase} {label}" for phrase in phrases for label in episode]
         if candidates:
             answers["answer by graph"] = candidates[int(np.argmax(unit(embed(candidates)) @ vector))]
         template = STAR_TEMPLATE.match(sample.question.question_id)
@@ -105,11 +103,12 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/graph_pointer.json")
     args = parser.parse_args()
     trained = load(args, ("prompt",))
-    embed = Embedder(trained.config["text_encoder"], trained.config["text_encoder_dtype"]).embed
+    embedder = Embedder(trained.config["text_encoder"], trained.config["text_encoder_dtype"])
+    grounder = Grounder(embedder, trained.params.grounding)
     with open(args.predictions, encoding="utf-8") as lines:
         predictions = {(r["split"], r["question_id"]): r for r in map(json.loads, lines)}
     splits = list(dict.fromkeys(split for split, _ in predictions))
-    result = {s: split_rows(trained, embed, s, args.shards, predictions) for s in splits}
+    result = {s: split_rows(trained, grounder, s, args.shards, predictions) for s in splits}
     print(f"{'row':<28}" + "".join(f"{s:>20}" for s in splits))
     for name in result[splits[0]]:
         print(f"{name:<28}" + "".join(f"{result[s][name]['all']:>20.3f}" for s in splits))
