@@ -80,6 +80,7 @@ align:                          # stage 1: graph path alone against answer embed
   shuffle_buffer: 2000          # questions shuffled at once (whole episodes with episode_batches)
   episode_batches: true         # batches of whole episodes: each graph encoded once for all its questions
   flip_pe_signs: true           # random Laplacian-PE signs per graph while training (false: the signs of prepare)
+  rename_labels: 0.0            # share of training episodes whose objects are renamed on the fly to random words (0: the paper; needs embed.rename_words)
 
 train:                          # stage 2: the whole model
   epochs: 3                     # each a quarter of the training split (limit_train_batches)
@@ -119,6 +120,7 @@ runtime:                        # how and where the model stages run (align, tra
 grounding:                      # evaluate and answer: the answer's object mapped onto the episode's own node labels
   enabled: true                 # false: the answer as generated (the paper)
   min_similarity: 0.3           # MiniLM cosine a label needs to replace an answer that names no label of the episode
+  pointer_weight: 10.0          # the graph path's node attention beside text similarity in choosing the label (0: text alone; needs question pooling and the Q-Former)
 
 evaluate:
   splits: [test, test_novel_objects, test_novel_verbs, val]   # the first is the reported split; val chose the checkpoint and the champion

@@ -5,9 +5,11 @@ import pytest
 import torch
 from conftest import TINY_MODEL, SampleData, project_params, save_tiny_llm
 
+from dygenc.data.batch import slot_labels
 from dygenc.data.graphs import episode_labels
 from dygenc.data.prompts import AnswerDrafts, PromptBuilder
 from dygenc.errors import DataError, ParamsError
+from dygenc.grounding import attention_shares
 from dygenc.model.checkpoint import assert_same_architecture, build_model, load_model, save_model
 from dygenc.model.graph_encoder import GraphTransformer
 from dygenc.model.projector import Projector
@@ -135,6 +137,27 @@ def test_graph_path_output_of_a_question_does_not_depend_on_its_batch(tiny_param
     alone = path([samples[shortest]])[:1]
     together = path([samples[shortest], samples[longest]])[:1]
     assert torch.allclose(alone, together, atol=1e-5)
+
+
+def test_node_attention_shares_each_questions_attention_among_its_nodes_in_slot_order(tiny_params, data):
+    """The pointer grounding reads: one weight per (question, frame, node) row of the collated batch,
+    summing to 1 per question, and the rows are the labels :func:`slot_labels` names."""
+    model, _ = model_for(tiny_params, data)
+    model.eval()
+    samples = data.questions("train", 6)
+    batch = data.batch(samples, model.config)
+    weights = model.graph_path.node_attention(batch.graphs, batch.question_emb)
+    rows = slot_labels(samples)
+    assert weights.shape == batch.graphs.slot_nodes.shape == (len(rows),)
+    question = torch.tensor([q for q, _ in rows])
+    assert torch.allclose(torch.zeros(6).index_add_(0, question, weights), torch.ones(6), atol=1e-5)
+    features = batch.graphs.x[batch.graphs.slot_nodes, : data.table.dim]
+    assert torch.equal(features, data.table.vectors[data.table.rows([label for _, label in rows])].float())
+    shares = attention_shares(weights.numpy(), samples)
+    assert [set(s) for s in shares] == [set(episode_labels(q.frames)) for q in samples]  # the person left out
+    assert all(0 < sum(s.values()) <= 1 + 1e-5 for s in shares)
+    mean_pooled, _ = model_for(tiny_params, data, gnn=dataclasses.replace(tiny_params.model.gnn, pooling="mean"))
+    assert not mean_pooled.graph_path.points_at_nodes
 
 
 def test_each_distinct_graph_of_a_batch_is_encoded_once(tiny_params, data):

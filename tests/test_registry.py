@@ -244,7 +244,10 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
     from dygenc.params import GroundingParams
 
     model_dir, params = saved_model
-    settings = replace(AnswerSettings.from_params(params), grounding=GroundingParams(enabled=True, min_similarity=-1.0))
+    settings = replace(
+        AnswerSettings.from_params(params),
+        grounding=GroundingParams(enabled=True, min_similarity=-1.0, pointer_weight=0.0),
+    )
     answerer = Answerer(model_dir, settings)
     answerer.prompts.decode = lambda ids: ["picked up the teapot", "turned on the coffee maker"][: len(ids)]
     out = answerer.answer(episode(), ["What was held?", "Which machine was switched on?"])

@@ -53,6 +53,9 @@ def test_the_renamer_renames_whole_episodes_or_nothing():
     assert third - {"person"} <= set(words) and third != first  # another episode, another draw
     answer = out[0].question.answer
     assert answer in first and out[1].question.answer == answer
+    # an episode renamed again takes the same words (its strings are embedded once), another seed others
+    assert LabelRenamer(words, 1.0)(batch) == out
+    assert LabelRenamer(words, 1.0, seed=1)(batch) != out
     assert LabelRenamer(words, 0.0)(batch) == batch
     with pytest.raises(ValueError, match="not in"):
         LabelRenamer(words, 1.5)

@@ -4,20 +4,27 @@ episode's node labels through the text encoder.
 A generated answer names its object last (``The box.``, ``took box``): an answer that contains a node
 label of its episode (the person aside) names it; otherwise each run of its final words is compared by
 cosine with the embeddings of the episode's labels, and with ``grounding.enabled`` the closest run is
-replaced by its nearest label when their similarity is at least ``grounding.min_similarity``: a model that emits a training-vocabulary word ("towel") for an
-object it never saw ("washcloth") is mapped back to the graph. The same match tells a robot which node
-(label, frames, node ids) the answer is about (``dygenc answer --explain``).
+replaced by its nearest label when their similarity is at least ``grounding.min_similarity``: a
+model that emits a training-vocabulary word ("towel") for an object it never saw ("washcloth") is
+mapped back to the graph. With ``grounding.pointer_weight`` w > 0 the graph path points too: the
+label chosen maximizes (cosine of the run with the label) + w x (the share of the question's
+attention that the label's nodes take, :meth:`GraphPath.node_attention`), so the node the graph
+path found wins even when the word generated resembles another label, or none. The same match
+tells a robot which node (label, frames, node ids) the answer is about (``dygenc answer --explain``).
 """
 
 from __future__ import annotations
 
+from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from dygenc.data.batch import Batch, slot_labels
 from dygenc.data.embeddings import Embedder
-from dygenc.data.graphs import Frame, normalize_answer
+from dygenc.data.graphs import PERSON, Frame, normalize_answer
+from dygenc.data.shards import QuestionSample
 from dygenc.params import GroundingParams
 
 MAX_SLOT_WORDS = 4  # the longest run of final words tried as the answer's object
@@ -34,12 +41,16 @@ def object_slots(answer: str) -> list[tuple[str, str]]:
 @dataclass
 class Match:
     """The episode label an answer names: one it contains (``exact``, similarity 1), else the label
-    nearest by cosine to one of its final word runs, which ``before`` precedes."""
+    chosen for one of its final word runs, which ``before`` precedes: the nearest by cosine, or with
+    the graph path's vote the best by text and vote together. ``similarity`` is the chosen label's
+    cosine with its run, ``closest`` the highest cosine of any run with any label (whether the answer
+    names something like a label at all: what ``grounding.min_similarity`` gates)."""
 
     label: str
     similarity: float
     exact: bool
     before: str = ""
+    closest: float = 1.0
 
     def located(self, frames: Sequence[Frame]) -> dict:
         """The label with the frames it appears in and its node id in each (what a robot acts on)."""
@@ -53,6 +64,16 @@ class Match:
         }
 
 
+def attention_shares(node_attention: np.ndarray, samples: Sequence[QuestionSample]) -> list[dict[str, float]]:
+    """Per question, each label's share of its node attention ([R] rows of
+    :meth:`GraphPath.node_attention`, laid out as :func:`slot_labels` says), the person left out."""
+    shares: list[dict[str, float]] = [defaultdict(float) for _ in samples]
+    for (question, label), weight in zip(slot_labels(samples), node_attention.tolist()):
+        if label != PERSON:
+            shares[question][label] += weight
+    return [dict(s) for s in shares]
+
+
 class Grounder:
     """Matches answers to episode labels through the (cached) text encoder."""
 
@@ -60,8 +81,17 @@ class Grounder:
         self.embedder = embedder
         self.params = params
 
-    def match(self, answers: Sequence[str], labels: Sequence[Sequence[str]]) -> list[Match | None]:
-        """Per answer the label of its episode (``labels[i]``) it names; None without labels."""
+    def match(
+        self,
+        answers: Sequence[str],
+        labels: Sequence[Sequence[str]],
+        attention: Sequence[dict[str, float]] | None = None,
+    ) -> list[Match | None]:
+        """Per answer the label of its episode (``labels[i]``) it names; None without labels.
+        ``attention`` (per answer, label -> the share of the question's node attention it takes:
+        :func:`attention_shares`) adds the graph path's pointer at ``grounding.pointer_weight``;
+        without it, or at weight 0, text similarity alone decides."""
+        weight = self.params.pointer_weight if attention is not None else 0.0
         slots = [object_slots(a) for a in answers]
         texts = [t for row in slots for _, t in row] + [label for row in labels for label in row]
         texts = list(dict.fromkeys(texts))
@@ -69,7 +99,7 @@ class Grounder:
         vectors = vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), 1e-12)
         row = {t: i for i, t in enumerate(texts)}
         out: list[Match | None] = []
-        for answer, runs, candidates in zip(answers, slots, labels):
+        for i, (answer, runs, candidates) in enumerate(zip(answers, slots, labels)):
             if not candidates or not runs:
                 out.append(None)
                 continue
@@ -78,15 +108,26 @@ class Grounder:
             if named:  # the answer names a label of the episode: the longest one it names
                 out.append(Match(max(named, key=len), 1.0, True))
                 continue
-            sims = vectors[[row[c] for c in candidates]] @ vectors[[row[t] for _, t in runs]].T  # [labels, runs]
-            best_label, best_run = np.unravel_index(int(np.argmax(sims)), sims.shape)
-            out.append(Match(candidates[best_label], float(sims[best_label, best_run]), False, runs[best_run][0]))
+            sims = vectors[[row[t] for _, t in runs]] @ vectors[[row[c] for c in candidates]].T  # [runs, labels]
+            score = sims + weight * np.array([attention[i].get(c, 0.0) for c in candidates]) if weight else sims
+            best_run, best_label = np.unravel_index(int(np.argmax(score)), score.shape)
+            chosen = float(sims[best_run, best_label])
+            out.append(Match(candidates[best_label], chosen, False, runs[best_run][0], float(sims.max())))
         return out
+
+    def attention(self, model, batch: Batch, samples: Sequence[QuestionSample]) -> list[dict[str, float]] | None:
+        """The graph path's node attention per question of ``batch`` (``samples``, collated) as label
+        shares, for :meth:`match`; None at ``pointer_weight`` 0 or for a model without question
+        pooling and Q-Former (those ground by text alone)."""
+        path = model.graph_path
+        if not self.params.pointer_weight or path is None or not path.points_at_nodes:
+            return None
+        return attention_shares(path.node_attention(batch.graphs, batch.question_emb).cpu().numpy(), samples)
 
     def ground(self, answer: str, match: Match | None) -> str:
         """The answer with its object replaced by the matched label where the match is close enough
         (whether grounding is on is the caller's choice); else the answer as generated."""
-        if match is None or match.exact or match.similarity < self.params.min_similarity:
+        if match is None or match.exact or match.closest < self.params.min_similarity:
             return answer
         end = "." if answer.rstrip().endswith(".") else ""
         return f"{match.before} {match.label}".strip() + end

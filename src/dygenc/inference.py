@@ -115,6 +115,7 @@ class Answerer:
         phrases = self.config.get("answer_phrases", ())
         batch = Collator(table, self.model.config, cap, self.prompts, layouts, draft_phrases=phrases)(samples)
         with self.autocast():
+            attention = self.grounder.attention(self.model, batch, samples)
             ids = self.model.generate(
                 batch,
                 self.settings.max_new_tokens,
@@ -123,7 +124,8 @@ class Answerer:
                 loop=self.settings.greedy_loop,
             )
         generated = self.prompts.decode(ids)
-        matches = self.grounder.match(generated, [episode_labels(s.frames) for s in samples])
+        labels = [episode_labels(s.frames) for s in samples]
+        matches = self.grounder.match(generated, labels, attention)
         out = []
         for s, answer, match in zip(samples, generated, matches):
             record = {"episode_id": episode_id, "question": s.question.question, "answer": answer}

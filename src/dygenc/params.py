@@ -78,6 +78,7 @@ class AlignParams:
     shuffle_buffer: int  # questions shuffled at once (whole episodes with episode_batches)
     episode_batches: bool  # batches of whole episodes: each graph encoded once for all its questions
     flip_pe_signs: bool  # random Laplacian-PE signs per graph while training
+    rename_labels: float  # share of training episodes whose objects are renamed to random words (0: the paper)
 
 
 @dataclass
@@ -142,6 +143,9 @@ class GroundingParams:
 
     enabled: bool  # false: the answer as generated (the paper)
     min_similarity: float  # a label at least this similar replaces an answer that names no label of the episode
+    pointer_weight: (
+        float  # the graph path's node attention beside text similarity in choosing the label (0: text alone)
+    )
 
 
 @dataclass

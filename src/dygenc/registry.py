@@ -102,8 +102,10 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
         # a version registered before these settings decodes as then
         for key in ("merge_lora", "greedy_loop", "draft_answers"):
             settings.setdefault(key, False)
-        # a model registered before grounding existed answers as it was evaluated: ungrounded
-        settings["grounding"] = GroundingParams(**settings.get("grounding", {"enabled": False, "min_similarity": 1.0}))
+        # a model registered before grounding existed answers as it was evaluated: ungrounded;
+        # one registered before the graph path's pointer grounds by text alone
+        grounding = {"pointer_weight": 0.0, **settings.get("grounding", {"enabled": False, "min_similarity": 1.0})}
+        settings["grounding"] = GroundingParams(**grounding)
         return Answerer(context.artifacts["model"], AnswerSettings(**settings))
 
     def predict(self, context, model_input: Any, params: dict | None = None) -> list[dict]:

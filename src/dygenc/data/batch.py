@@ -80,6 +80,12 @@ class Batch:
         return Batch(**moved)
 
 
+def slot_labels(samples: Sequence[QuestionSample]) -> list[tuple[int, str]]:
+    """(question, node label) of each row of the collated :attr:`GraphBatch.slot_nodes`: question by
+    question, frame by frame, node by node, as :class:`Collator` lays them out."""
+    return [(b, label) for b, s in enumerate(samples) for f in s.frames for label in f.graph.nodes]
+
+
 def sequence_text(sample: QuestionSample) -> str:
     """The full textualization of a question's graph sequence (the text baselines' context)."""
     return "\n".join(textualize(f.graph, int(f.t) if float(f.t).is_integer() else f.t) for f in sample.frames)

@@ -19,6 +19,7 @@ import numpy as np
 
 from dygenc.data.graphs import Frame, Graph, episode_labels
 from dygenc.data.shards import QuestionSample
+from dygenc.errors import ParamsError
 
 _WORD = re.compile(r"[a-z]+")
 
@@ -68,13 +69,22 @@ def rename_sample(sample: QuestionSample, mapping: dict[str, str]) -> QuestionSa
 class LabelRenamer:
     """Renames, with probability ``probability`` per episode of a batch, every node label of the
     episode but the person to distinct random words, the same for all of its questions (so the
-    batch still encodes each of its graphs once). Draws from numpy's generator, which Lightning seeds."""
+    batch still encodes each of its graphs once). Whether an episode is renamed is drawn each time
+    from numpy's generator, which Lightning seeds; its words are drawn once per episode (seeded by
+    ``seed`` and the episode id), so that the renamed strings recur from epoch to epoch and are
+    embedded once: the new strings of every batch cost the text encoder about 1.6x stage 1's time."""
 
-    def __init__(self, words: Sequence[str], probability: float) -> None:
+    def __init__(self, words: Sequence[str], probability: float, seed: int = 0) -> None:
         if not 0 <= probability <= 1:
             raise ValueError(f"renaming probability {probability} is not in [0, 1]")
         self.words = list(words)
         self.probability = probability
+        self.seed = seed
+
+    def words_for(self, episode_id: str, labels: Sequence[str]) -> dict[str, str]:
+        """The episode's renaming: each label to a distinct word, the same at every call."""
+        picks = random.Random(f"{self.seed}:{episode_id}").sample(range(len(self.words)), len(labels))
+        return {label: self.words[i] for label, i in zip(labels, picks)}
 
     def __call__(self, samples: list[QuestionSample]) -> list[QuestionSample]:
         mappings: dict[str, dict[str, str]] = {}
@@ -83,8 +93,22 @@ class LabelRenamer:
             if sample.episode_id not in mappings:
                 labels = episode_labels(sample.frames)
                 renamed = np.random.random() < self.probability and len(labels) <= len(self.words)
-                picks = np.random.choice(len(self.words), len(labels), replace=False) if renamed else []
-                mappings[sample.episode_id] = {label: self.words[i] for label, i in zip(labels, picks)}
+                mappings[sample.episode_id] = self.words_for(sample.episode_id, labels) if renamed else {}
             mapping = mappings[sample.episode_id]
             out.append(rename_sample(sample, mapping) if mapping else sample)
         return out
+
+
+def label_renamer(
+    words: Sequence[str], probability: float, knob: str, embeddings: str, seed: int = 0
+) -> LabelRenamer | None:
+    """The renamer a stage's ``knob`` (``align.rename_labels`` / ``train.rename_labels``) asks for,
+    drawing from the label table's ``words``; ``None`` when the knob is 0. Refuses a table without words."""
+    if not probability:
+        return None
+    if not words:
+        raise ParamsError(
+            f"{knob}={probability} renames labels to the words embed.rename_words embeds, but the "
+            f"embeddings in {embeddings} hold none: set embed.rename_words (e.g. 5000) and re-run `dygenc embed`"
+        )
+    return LabelRenamer(words, probability, seed)

@@ -93,6 +93,26 @@ class GraphPath(nn.Module):
         tokens = self.temporal(tokens, graphs.t_norm).masked_fill(padding.unsqueeze(-1), 0.0)
         return tokens, padding
 
+    @property
+    def points_at_nodes(self) -> bool:
+        """Whether :meth:`node_attention` applies: question pooling and a Q-Former."""
+        return self.encoder.pools_per_question and self.sequence_encoder is not None
+
+    @torch.no_grad()
+    def node_attention(self, graphs: GraphBatch, question_emb: Tensor) -> Tensor:
+        """[R] how much of each question's attention each of its frames' nodes takes (the rows of
+        ``graphs.slot_nodes``): the last Q-Former layer's cross-attention on the node's frame (mean
+        over heads and queries) x the node's question-pooling weight in that frame. Per question the
+        rows sum to 1; a pointer over the episode's nodes that reads no label's meaning."""
+        if not self.points_at_nodes:
+            raise ValueError("node attention needs model.gnn.pooling=question and the Q-Former")
+        b, m = graphs.sequence.shape
+        h = self.encoder.node_states(graphs.x, graphs.edge_index, graphs.edge_attr)  # [N, d]
+        question = question_emb[graphs.slot_index // m]
+        pooled = self.encoder.pool.weights(h[graphs.slot_nodes], question, graphs.slot_index, b * m).squeeze(-1)
+        frames = self(graphs, question_emb, return_attention=True).attention[-1].float().mean(dim=(1, 2))  # [B, m]
+        return pooled.float() * frames.flatten()[graphs.slot_index]
+
     def forward(self, graphs: GraphBatch, question_emb: Tensor, return_attention: bool = False) -> GraphPathOutput:
         tokens, padding = self.graph_tokens(graphs, question_emb)
         if self.sequence_encoder is None:

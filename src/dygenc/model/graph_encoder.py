@@ -34,9 +34,12 @@ class QuestionPooling(nn.Module):
         for linear in (self.question, self.gate[0], self.gate[2]):
             linear.reset_parameters()
 
+    def weights(self, h: Tensor, question: Tensor, index: Tensor, size: int) -> Tensor:
+        """[R, 1] each row's share of its question-frame (they sum to 1 per frame)."""
+        return softmax(self.gate(h + self.question(question)), index, num_nodes=size)
+
     def forward(self, h: Tensor, question: Tensor, index: Tensor, size: int) -> Tensor:
-        weights = softmax(self.gate(h + self.question(question)), index, num_nodes=size)  # [R, 1]
-        return scatter(weights * h, index, dim=0, dim_size=size, reduce="sum")
+        return scatter(self.weights(h, question, index, size) * h, index, dim=0, dim_size=size, reduce="sum")
 
 
 class GraphTransformer(nn.Module):

@@ -20,7 +20,8 @@ from safetensors.torch import save_file
 
 from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
-from dygenc.data.embeddings import LabelTable
+from dygenc.data.embeddings import Embedder, LabelTable
+from dygenc.data.renaming import label_renamer
 from dygenc.data.shards import shard_info
 from dygenc.io import atomic_dir, write_json
 from dygenc.model.dygenc import GraphPath
@@ -77,10 +78,19 @@ def run(
         table = LabelTable.load(embeddings)
         data = shard_info(shards)
         feature_dim = table.dim + data["lap_pe_k"]
+        rename = label_renamer(table.rename_words, cfg.rename_labels, "align.rename_labels", embeddings, cfg.seed)
+        train_collate = Collator(
+            table,
+            model,
+            runtime.max_graphs,
+            flip_pe_signs=cfg.flip_pe_signs,
+            rename=rename,
+            embedder=Embedder(table.encoder, table.dtype) if rename else None,
+        )
         dm = DyGEncDataModule(
             shards,
             batch_size=cfg.batch_size,
-            train_collate=Collator(table, model, runtime.max_graphs, flip_pe_signs=cfg.flip_pe_signs),
+            train_collate=train_collate,
             val_collate=Collator(table, model, runtime.max_graphs),
             shuffle_buffer=cfg.shuffle_buffer,
             episode_batches=cfg.episode_batches,

@@ -81,9 +81,10 @@ def predict(
     """One record per question: its ids, type, categories, answer, token counts, the greedy
     prediction (``generated`` before grounding) and its length in tokens, the episode label it names
     (``grounded_label``, its cosine ``grounding_similarity``), and the best-scoring choice."""
-    records = []
+    records, attention = [], []
     for batch in batches(samples, collate, cfg.batch_size):
         with autocast():
+            attention.append(grounder.attention(model, batch, samples[len(records) : len(records) + batch.size]))
             soft = model.soft_tokens(batch)
             prefix = model.prefill(batch, soft)
             best = choice_scores(model, batch, prefix)  # before decoding, which extends the prefix's cache
@@ -94,7 +95,8 @@ def predict(
         for record, prediction, n, choice in zip(batch.records, prompts.decode(ids), lengths, best):
             mc = record["choices"][choice] if choice is not None else None
             records.append({**record, "prediction": prediction, "answer_tokens": n, "mc_choice": mc})
-    matches = grounder.match([r["prediction"] for r in records], [episode_labels(s.frames) for s in samples])
+    shares = [share for part in attention for share in part] if attention and attention[0] is not None else None
+    matches = grounder.match([r["prediction"] for r in records], [episode_labels(s.frames) for s in samples], shares)
     for record, match in zip(records, matches):
         record["generated"] = record["prediction"]
         record["grounded"] = grounder.ground(record["generated"], match)
@@ -181,6 +183,7 @@ def run(
         draft_phrases=config.get("answer_phrases", ()),
     )
     grounder = Grounder(Embedder(config["text_encoder"], config["text_encoder_dtype"]), params.grounding)
+    points = model.graph_path is not None and model.graph_path.points_at_nodes  # grounding's pointer applies
     reads_graphs = model.graph_path is not None or model.config.graph_text_in_prompt
     reported = cfg.splits[0]
     # a split beside the reported one that this dataset lacks (the sample's open-vocabulary splits
@@ -234,7 +237,11 @@ def run(
             "shuffled_graphs": scores(shuffled),
             "llm_input_tokens": {"graph": graph, "full_text": full_text, "subgraph_text": note},
             "compression": graph / max(1e-9, full_text),
-            "grounding": {"enabled": params.grounding.enabled, **grounding_report(records)},
+            "grounding": {
+                "enabled": params.grounding.enabled,
+                "pointer_weight": params.grounding.pointer_weight if points else 0.0,
+                **grounding_report(records),
+            },
         }
         if split == reported and cfg.compare_retrieval and retrieved is not None:
             other = predict(

@@ -20,9 +20,9 @@ from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import Embedder, LabelTable
 from dygenc.data.graphs import answer_phrases, episode_labels
 from dygenc.data.prompts import PromptBuilder
-from dygenc.data.renaming import LabelRenamer
+from dygenc.data.renaming import LabelRenamer, label_renamer
 from dygenc.data.shards import QuestionStream, shard_info
-from dygenc.errors import DataError, ParamsError
+from dygenc.errors import DataError
 from dygenc.io import load_json, write_json
 from dygenc.model.checkpoint import assert_same_architecture, build_model, save_model
 from dygenc.model.dygenc import DyGEnc
@@ -107,11 +107,7 @@ def run(
     params.check_choices(["model", "runtime"])  # before any work: this stage reads both sections whole
     L.seed_everything(t.seed, workers=True)
     table = LabelTable.load(embeddings)
-    if t.rename_labels and not table.rename_words:
-        raise ParamsError(
-            f"train.rename_labels={t.rename_labels} renames labels to the words embed.rename_words embeds, but the "
-            f"embeddings in {embeddings} hold none: set embed.rename_words (e.g. 5000) and re-run `dygenc embed`"
-        )
+    rename = label_renamer(table.rename_words, t.rename_labels, "train.rename_labels", embeddings, t.seed)
     data = shard_info(shards)
     feature_dim = table.dim + data["lap_pe_k"]
     model, tokenizer = build_model(
@@ -137,7 +133,6 @@ def run(
             embedder=embedder,
         )
 
-    rename = LabelRenamer(table.rename_words, t.rename_labels) if t.rename_labels else None
     dm = DyGEncDataModule(
         shards,
         batch_size=t.micro_batch_size,
