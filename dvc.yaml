@@ -67,6 +67,7 @@ stages:
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
       - src/dygenc/model/config.py
       - src/dygenc/model/dygenc.py

@@ -11,6 +11,9 @@ the episode, embedded by the same text encoder. Rows, open-ended accuracy by the
 - ``object by graph, w``: an answer that names no label of its episode keeps its leading words and
   takes the label that maximizes (cosine of the answer's final words with the label) + w x (cosine of
   the graph vector with the leading words + label): grounding with the graph path's vote;
+- ``pointer, w``: grounding with the graph path's node attention at ``grounding.pointer_weight`` w
+  (:class:`~dygenc.grounding.Grounder`, as ``evaluate`` grounds; w 0 is grounding by text alone),
+  on the answers as generated;
 - ``answer by graph``: the graph path alone, the nearest of the episode's labels and of every
   training answer phrase (``answer_phrases`` of the model) followed by each label; its verbs are the
   training verbs, so it cannot name an unseen one.
@@ -26,33 +29,37 @@ from __future__ import annotations
 import argparse
 import json
 from collections import defaultdict
+from dataclasses import replace
 
 import numpy as np
 import torch
 from trained_model import add_arguments, graph_vote, load
 
-from dygenc.data.datamodule import batches
 from dygenc.data.embeddings import Embedder
 from dygenc.data.graphs import answer_matches, episode_labels
 from dygenc.data.shards import QuestionStream
 from dygenc.evaluation.metrics import STAR_TEMPLATE
-from dygenc.grounding import Grounder, object_slots
+from dygenc.grounding import Grounder, attention_shares, object_slots
 from dygenc.io import write_json
 
 WEIGHTS = (0.5, 1.0, 2.0, 100.0)
+POINTER_WEIGHTS = (0.0, 1.0, 3.0, 10.0, 100.0)
 
 
 def unit(vectors: np.ndarray) -> np.ndarray:
     return vectors / np.maximum(np.linalg.norm(vectors, axis=-1, keepdims=True), 1e-12)
 
 
-def graph_vectors(trained, samples) -> np.ndarray:
-    """[Q, text dim] each question's graph vote (unit length)."""
-    out = []
-    for batch in batches(samples, trained.collate, 32):
+def graph_vectors(trained, samples) -> tuple[np.ndarray, list[dict[str, float]]]:
+    """[Q, text dim] each question's graph vote (unit length), and its node attention as label shares."""
+    votes, shares = [], []
+    for start in range(0, len(samples), 32):
+        batch = trained.collate(samples[start : start + 32])
         with torch.no_grad(), trained.autocast():
-            out.append(graph_vote(trained.model, batch).numpy())
-    return np.concatenate(out)
+            votes.append(graph_vote(trained.model, batch).numpy())
+            weights = trained.model.graph_path.node_attention(batch.graphs, batch.question_emb)
+        shares += attention_shares(weights.numpy(), samples[start : start + 32])
+    return np.concatenate(votes), shares
 
 
 def pointed(generated: str, labels: list[str], vector: np.ndarray, embed, named: bool) -> dict[float, str]:
@@ -72,14 +79,14 @@ def pointed(generated: str, labels: list[str], vector: np.ndarray, embed, named:
 
 def split_rows(trained, grounder: Grounder, split: str, shards: str, predictions: dict) -> dict:
     samples = list(QuestionStream(f"{shards}/{split}"))
-    vectors = graph_vectors(trained, samples)
+    vectors, shares = graph_vectors(trained, samples)
     phrases = trained.config.get("answer_phrases", [])
     embed = grounder.embedder.embed
     records = [predictions[split, sample.question.question_id] for sample in samples]
     labels = [episode_labels(sample.frames) for sample in samples]
     matches = grounder.match([r["generated"] for r in records], labels)
     hits: dict[str, dict[str, list[bool]]] = defaultdict(lambda: defaultdict(list))
-    for sample, record, episode, match, vector in zip(samples, records, labels, matches, vectors):
+    for sample, record, episode, match, vector, share in zip(samples, records, labels, matches, vectors, shares):
         answers = {"llm": record["prediction"]}
         named = match is not None and match.exact
         for weight, answer in pointed(record["generated"], episode, vector, embed, named).items():
@@ -87,6 +94,10 @@ def split_rows(trained, grounder: Grounder, split: str, shards: str, predictions
         candidates = episode + [f"{phrase} {label}" for phrase in phrases for label in episode]
         if candidates:
             answers["answer by graph"] = candidates[int(np.argmax(unit(embed(candidates)) @ vector))]
+        for weight in POINTER_WEIGHTS:
+            pointer = Grounder(grounder.embedder, replace(grounder.params, pointer_weight=weight))
+            (match,) = pointer.match([record["generated"]], [episode], [share])
+            answers[f"pointer, w {weight}"] = pointer.ground(record["generated"], match)
         template = STAR_TEMPLATE.match(sample.question.question_id)
         for name, answer in answers.items():
             correct = answer_matches(answer, record["answer"])

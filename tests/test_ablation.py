@@ -139,7 +139,7 @@ def test_grid_table_prints_and_writes_the_paper_shaped_markdown(store, tmp_path,
 def test_open_vocabulary_table_shows_each_split_and_the_llm_tokens(store, capsys):
     assert main(["--params", str(store["params"]), "grid", "table", "open_vocabulary"]) == 0
     assert capsys.readouterr().out.splitlines() == [
-        "**Grid open_vocabulary (5 variants)**",
+        "**Grid open_vocabulary (7 variants)**",
         "",
         "| Setup | In-vocab test | Novel objects | Novel verbs | LLM tokens | Compr. |",
         "|---|---|---|---|---|---|",
@@ -183,7 +183,15 @@ def test_grids_hold_the_papers_variants():
             "paper",
         ],
         "profiles": ["paper"],
-        "open_vocabulary": ["paper", "renaming", "subgraph text", "grounding", "all three"],
+        "open_vocabulary": [
+            "paper",
+            "renaming",
+            "subgraph text",
+            "grounding by text",
+            "grounding with the pointer",
+            "stage-1 renaming + pointer",
+            "all",
+        ],
     }
     paper = variant_params(load_params(PROJECT_PARAMS), GRIDS["profiles"]["paper"])
     assert (paper.align.enabled, paper.model.qformer.question_aware, paper.model.gnn.pooling) == (False, False, "mean")

@@ -81,8 +81,14 @@ GRIDS: dict[str, dict[str, dict]] = {
         "paper": {"grounding.enabled": False},
         "renaming": {**_RENAMING, "grounding.enabled": False},
         "subgraph text": {"model.subgraph_text.enabled": True, "grounding.enabled": False},
-        "grounding": {"grounding.enabled": True},
-        "all three": {**_RENAMING, "model.subgraph_text.enabled": True, "grounding.enabled": True},
+        "grounding by text": {"grounding.enabled": True, "grounding.pointer_weight": 0.0},
+        "grounding with the pointer": {"grounding.enabled": True},
+        "stage-1 renaming + pointer": {
+            "embed.rename_words": 5000,
+            "align.rename_labels": 0.5,
+            "grounding.enabled": True,
+        },
+        "all": {**_RENAMING, "model.subgraph_text.enabled": True, "grounding.enabled": True},
     },
 }
 NOVEL_SPLITS = ("test_novel_objects", "test_novel_verbs")
