@@ -166,7 +166,7 @@ def test_cli_keeps_each_formats_held_out_split(tmp_path, capsys):
     assert main(["sample", str(tmp_path / "a"), "--format", "agqa", "--val-questions", "5"]) == 2
     assert "--val-questions: the agqa format has no val split (train, test)" in capsys.readouterr().err
     assert not (tmp_path / "a").exists()
-    # STAR's format has all three splits, and the open-vocabulary test splits beside them
+    # STAR's format has all three splits, and the open-vocabulary splits beside them
     argv = ["sample", str(tmp_path / "b"), "--train-questions", "8", "--val-questions", "4", "--test-questions", "4"]
     assert main([*argv, "-S", "sample.novel_questions=4"]) == 0
     assert sorted(p.name for p in (tmp_path / "b").glob("STAR_*.json")) == [
@@ -175,6 +175,7 @@ def test_cli_keeps_each_formats_held_out_split(tmp_path, capsys):
         "STAR_test_novel_verbs.json",
         "STAR_train.json",
         "STAR_val.json",
+        "STAR_val_novel_objects.json",
     ]
 
 

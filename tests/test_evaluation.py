@@ -168,14 +168,15 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     )
     saved = json.loads((tmp_path / "metrics" / "eval.json").read_text())
     assert saved == json.loads(json.dumps(result))
-    assert saved["split"] == "test" and saved["splits"] == ["test", "test_novel_objects", "test_novel_verbs", "val"]
+    splits = ["test", "test_novel_objects", "test_novel_verbs", "val", "val_novel_objects"]
+    assert saved["split"] == "test" and saved["splits"] == splits
     test, val = saved["test"], saved["val"]
     for key in ("metrics", "by_type", "shuffled_graphs", "n_questions", "llm_input_tokens", "text", "retrieval"):
         assert key in test, key
     assert {"bleu", "meteor", "bertscore"} <= set(test["text"])
     assert "retrieval" not in val and "text" not in val  # on the reported split only
     four = {"accuracy", "exact_match", "multiple_choice_accuracy", "hedged"}
-    novel = [saved["test_novel_objects"], saved["test_novel_verbs"]]
+    novel = [saved["test_novel_objects"], saved["test_novel_verbs"], saved["val_novel_objects"]]
     for block in (test, val, *novel):
         assert four <= set(block["metrics"]) and four <= set(block["shuffled_graphs"]["metrics"])
         assert set(block["by_type"]) == four and set(block["shuffled_graphs"]["by_type"]) == four
@@ -186,13 +187,13 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert test["llm_input_tokens"]["graph"] == 2 + 2  # k soft tokens + <graph> and </graph>
     assert test["llm_input_tokens"]["full_text"] > 50
     assert 0 <= test["retrieval"]["nodes_kept"] <= 1
-    assert [b["n_questions"] for b in novel] == [16, 16]
+    assert [b["n_questions"] for b in novel] == [16, 16, 16]
     for block in (test, val, *novel):
         assert block["grounding"]["enabled"] is True  # params.yaml grounds the answers it reports
         assert block["grounding"]["accuracy_grounded"] == block["metrics"]["accuracy"]
     lines = [json.loads(line) for line in (tmp_path / "eval" / "predictions.jsonl").read_text().splitlines()]
-    assert len(lines) == 80 and {"prediction", "answer", "correct", "exact", "hedged", "type"} <= set(lines[0])
-    assert {r["split"] for r in lines} == {"test", "val", "test_novel_objects", "test_novel_verbs"}
+    assert len(lines) == 96 and {"prediction", "answer", "correct", "exact", "hedged", "type"} <= set(lines[0])
+    assert {r["split"] for r in lines} == set(splits)
     assert all(r["mc_choice"] in r["choices"] for r in lines)
     assert all(r["prediction"] == r["generated"] for r in lines)  # grounding is off: reported, not applied
     assert all((r["grounded_label"] is None) == (not r["generated"].strip(" .!?,;:")) for r in lines)

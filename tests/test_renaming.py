@@ -81,7 +81,7 @@ def test_embed_draws_rename_words_no_split_uses_and_the_collator_embeds_renamed_
     data = SampleData(prepared)
     used = {
         w
-        for split in ("train", "val", "test", "test_novel_objects", "test_novel_verbs")
+        for split in ("train", "val", "test", "test_novel_objects", "test_novel_verbs", "val_novel_objects")
         for s in data.questions(split)
         for t in (s.question.question, *(n for f in s.frames for n in f.graph.nodes))
         for w in re.findall(r"[a-z]+", t.lower())

@@ -10,6 +10,7 @@ import yaml
 from dygenc.data.graphs import DropCounts, normalize_answer
 from dygenc.data.sample import (
     NOVEL_OBJECTS,
+    NOVEL_SPLITS,
     NOVEL_VERB_FORMS,
     OBJECT_SYNONYMS,
     OBJECTS,
@@ -162,7 +163,14 @@ def test_data_dvc_records_exactly_what_the_generator_writes(tmp_path):
     assert (obj.hash_info.value, meta.size, meta.nfiles) == (recorded["md5"], recorded["size"], recorded["nfiles"])
 
 
-NOVEL_SIZES = {"train": 400, "val": 100, "test": 60, "test_novel_objects": 60, "test_novel_verbs": 60}
+NOVEL_SIZES = {
+    "train": 400,
+    "val": 100,
+    "test": 60,
+    "test_novel_objects": 60,
+    "test_novel_verbs": 60,
+    "val_novel_objects": 60,
+}
 HELD_OUT_OBJECTS = {*NOVEL_OBJECTS, *(w for words in OBJECT_SYNONYMS.values() for w in words)}
 HELD_OUT_VERB_FORMS = {form for forms in NOVEL_VERB_FORMS.values() for form in forms}
 
@@ -202,6 +210,7 @@ def test_no_held_out_word_appears_in_train_or_val(novel_dir):
     for split, words, vocabulary in (
         ("test_novel_objects", HELD_OUT_OBJECTS, set(OBJECTS) - {"person"}),
         ("test_novel_verbs", set(NOVEL_VERB_FORMS), set(VERBS)),
+        ("val_novel_objects", HELD_OUT_OBJECTS, set(OBJECTS) - {"person"}),
     ):
         episodes = list(read_star(novel_dir, split, DropCounts()))
         assert len({q.question_id for e in episodes for q in e.questions}) == NOVEL_SIZES[split]
@@ -214,7 +223,7 @@ def test_renaming_is_consistent_within_an_episode(novel_dir):
     answer and choices name the episode's own words: an answer names a node (a verb edge) of the
     episode's graphs, and two episodes rename differently."""
     renamings = set()
-    for split in ("test_novel_objects", "test_novel_verbs"):
+    for split in ("test_novel_objects", "test_novel_verbs", "val_novel_objects"):
         records = json.loads((novel_dir / f"STAR_{split}.json").read_text())
         by_video = {e.episode_id: e for e in read_star(novel_dir, split, DropCounts())}
         checked = 0
@@ -223,7 +232,7 @@ def test_renaming_is_consistent_within_an_episode(novel_dir):
             labels = graph_labels([episode])
             nodes = {label for f in episode.frames for label in f.graph.nodes} - {"person"}
             verbs = labels & set(NOVEL_VERB_FORMS)
-            if split == "test_novel_objects":
+            if NOVEL_SPLITS[split] == "objects":
                 assert nodes <= HELD_OUT_OBJECTS, nodes - HELD_OUT_OBJECTS
                 for text in record_texts(r):
                     assert not [o for o in OBJECTS[1:] if has_phrase(o, text)], text

@@ -315,8 +315,9 @@ NOVEL_VERB_FORMS = {
     "carve": ("carve", "carved", "carved"),
     "lift": ("lift", "lifted", "lifted"),
 }
-# raw split -> what its episodes rename (the other splits rename nothing)
-NOVEL_SPLITS = {"test_novel_objects": "objects", "test_novel_verbs": "verbs"}
+# raw split -> what its episodes rename (the other splits rename nothing); val_novel_objects, with
+# the same held-out words, is where a setting for unseen objects is chosen (test_* only report)
+NOVEL_SPLITS = {"test_novel_objects": "objects", "test_novel_verbs": "verbs", "val_novel_objects": "objects"}
 
 
 @dataclass(frozen=True)
