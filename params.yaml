@@ -132,6 +132,7 @@ evaluate:
   compare_retrieval: true       # also report accuracy with PCST subgraph retrieval
   text_metrics: true            # BLEU, METEOR and BERTScore (local evaluate modules)
   bertscore_model: sentence-transformers/all-MiniLM-L6-v2
+  choice_pointer_weight: 16.0   # multiple choice: mean log-likelihood + w x the graph path's node attention on the label a choice names (0: the LLM alone, STAR's protocol)
 
 retrieval:
   enabled: false

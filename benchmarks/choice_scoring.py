@@ -1,8 +1,12 @@
 """Multiple-choice scoring variants on a trained model, chosen on ``val`` and reported on ``test``:
 each choice's log-likelihood summed and divided by its length to the power alpha (``evaluate``
-uses the mean, alpha = 1), and the LLM's mean log-likelihood plus w times the graph path's own vote
+uses the mean, alpha = 1), the LLM's mean log-likelihood plus w times the graph path's own vote
 (the projector's text-space vector against each choice's text embedding, over stage 1's
-temperature). Prints multiple-choice accuracy per type and writes it as JSON to ``--out``.
+temperature), and the mean plus w times the graph path's pointer (the share of the question's node
+attention on the episode label the choice names: ``evaluate.choice_pointer_weight``; w 0 is STAR's
+protocol). Variants are chosen on ``val`` (and ``val_novel_objects``) and reported on ``test`` (and
+the open-vocabulary test splits). Prints multiple-choice accuracy per type and writes it as JSON to
+``--out``.
 
 Run from the repository root after ``make demo``:
 
@@ -18,22 +22,29 @@ import torch
 import torch.nn.functional as F
 from trained_model import add_arguments, graph_vote, load
 
-from dygenc.data.datamodule import batches
+from dygenc.data.graphs import episode_labels
 from dygenc.data.shards import QuestionStream
+from dygenc.grounding import named_label, node_attention_shares
 from dygenc.io import write_json
 from dygenc.model.llm import continuation_logprobs
 
 ALPHAS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5)
 WEIGHTS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)
+POINTER_WEIGHTS = (0.0, 4.0, 8.0, 16.0, 32.0, 100.0)
+SPLITS = ("val", "test", "val_novel_objects", "test_novel_objects", "test_novel_verbs")
 
 
 def split_scores(model, collate, shards: str, split: str, temperature: float, autocast) -> dict[str, dict]:
     """Per variant, per question type (and ``all``), the share of questions whose best choice is the answer."""
     hits: dict[str, dict[str, list[bool]]] = defaultdict(lambda: defaultdict(list))
-    for batch in batches(list(QuestionStream(f"{shards}/{split}")), collate, 32):
+    samples = list(QuestionStream(f"{shards}/{split}"))
+    for start in range(0, len(samples), 32):
+        part = samples[start : start + 32]
+        batch = collate(part)
         with torch.no_grad(), autocast():
             vote = graph_vote(model, batch)  # [B, D]
             logp = continuation_logprobs(model._base, model.prefill(batch), batch.choice_tokens).float()
+            shares = node_attention_shares(model, batch, part)
         length = batch.choice_tokens.attention_mask.sum(1).float()
         cosine = vote @ F.normalize(batch.candidate_emb.float(), dim=-1).T / temperature  # [B, C]
         rows = defaultdict(list)
@@ -45,6 +56,9 @@ def split_scores(model, collate, shards: str, split: str, temperature: float, au
             mean = logp[rows[q]].sum(1) / length[rows[q]]
             variants = {f"length^{a}": logp[rows[q]].sum(1) / length[rows[q]] ** a for a in ALPHAS}
             variants |= {f"mean + {w} graph": mean + w * cosine[q, choices] for w in WEIGHTS}
+            labels = episode_labels(part[q].frames)
+            pointed = torch.tensor([shares[q].get(named_label(c, labels), 0.0) for c in record["choices"]])
+            variants |= {f"mean + {w} pointer": mean + w * pointed for w in POINTER_WEIGHTS}
             for name, score in variants.items():
                 correct = int(score.argmax()) == int(batch.choice_target[q])
                 hits[name][kind].append(correct)
@@ -61,15 +75,16 @@ def main() -> None:
     temperature = trained.params.align.temperature
     result = {
         split: split_scores(trained.model, trained.collate, args.shards, split, temperature, trained.autocast)
-        for split in ("val", "test")
+        for split in SPLITS
     }
+    families = {"length": "length^", "graph": " graph", "pointer": " pointer"}
     best = {
-        kind: max((n for n in result["val"] if n.startswith(kind)), key=lambda n: result["val"][n]["all"])
-        for kind in ("length", "mean +")
+        family: max((n for n in result["val"] if mark in n), key=lambda n: result["val"][n]["all"])
+        for family, mark in families.items()
     }
-    print(f"{'variant':<20} {'val':>6} {'test':>6}")
+    print(f"{'variant':<22}" + "".join(f"{s:>20}" for s in SPLITS))
     for name in result["val"]:
-        print(f"{name:<20} {result['val'][name]['all']:>6.3f} {result['test'][name]['all']:>6.3f}")
+        print(f"{name:<22}" + "".join(f"{result[s][name]['all']:>20.3f}" for s in SPLITS))
     print("best on val: " + ", ".join(f"{n} (test {result['test'][n]['all']:.3f})" for n in best.values()))
     write_json(args.out, {"model": args.model, "splits": result, "best_on_val": list(best.values())})
     print(f"written to {args.out}")

@@ -240,3 +240,27 @@ def test_metrics_of_a_record():
     assert scored["accuracy"] == pytest.approx(2 / 3) and scored["exact_match"] == pytest.approx(1 / 3)
     assert scored["multiple_choice_accuracy"] == 0.5 and scored["hedged"] == pytest.approx(1 / 3)
     assert tables(rows)["exact_match"]["Interaction"] == 0.5
+
+
+def test_multiple_choice_adds_the_graph_paths_attention_on_the_label_a_choice_names():
+    """Weight 0 is STAR's protocol (the best mean log-likelihood); at weight 1 a choice naming the
+    label the question's node attention fell on overtakes a slightly likelier one."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from dygenc.data.graphs import Frame
+    from dygenc.stages.evaluate import choice_scores
+
+    frames = [Frame("1", 0.0, Graph(("person", "cup", "kettle", "box"), ((0, 2, "holding"),)))]
+    samples = [SimpleNamespace(frames=frames)] * 2
+    batch = SimpleNamespace(
+        size=2,
+        choice_tokens=SimpleNamespace(question_of=torch.tensor([0, 0, 0, 1, 1])),
+        records=[{"choices": ["The cup.", "The kettle.", "The box."]}, {"choices": ["Took kettle.", "Took box."]}],
+    )
+    model = SimpleNamespace(choice_logprobs=lambda batch, prefix: torch.tensor([-1.0, -1.2, -3.0, -0.5, -0.6]))
+    shares = [{"cup": 0.1, "kettle": 0.5, "box": 0.0}, {"kettle": 0.0, "box": 0.2}]
+    assert choice_scores(model, batch, None, samples, shares, 0.0) == [0, 0]
+    assert choice_scores(model, batch, None, samples, shares, 1.0) == [1, 1]
+    assert choice_scores(model, batch, None, samples, None, 1.0) == [0, 0]  # no attention: the LLM alone

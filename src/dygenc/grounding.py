@@ -64,6 +64,22 @@ class Match:
         }
 
 
+def named_label(text: str, labels: Sequence[str]) -> str | None:
+    """The longest of ``labels`` that ``text`` names as whole words (normalized), or None."""
+    said = f" {normalize_answer(text)} "
+    named = [c for c in labels if normalize_answer(c) and f" {normalize_answer(c)} " in said]
+    return max(named, key=len) if named else None
+
+
+def node_attention_shares(model, batch: Batch, samples: Sequence[QuestionSample]) -> list[dict[str, float]] | None:
+    """The graph path's node attention per question of ``batch`` (``samples``, collated) as label
+    shares (:func:`attention_shares`); None for a model without question pooling and Q-Former."""
+    path = model.graph_path
+    if path is None or not path.points_at_nodes:
+        return None
+    return attention_shares(path.node_attention(batch.graphs, batch.question_emb).cpu().numpy(), samples)
+
+
 def attention_shares(node_attention: np.ndarray, samples: Sequence[QuestionSample]) -> list[dict[str, float]]:
     """Per question, each label's share of its node attention ([R] rows of
     :meth:`GraphPath.node_attention`, laid out as :func:`slot_labels` says), the person left out."""
@@ -103,10 +119,9 @@ class Grounder:
             if not candidates or not runs:
                 out.append(None)
                 continue
-            said = f" {normalize_answer(answer)} "
-            named = [c for c in candidates if normalize_answer(c) and f" {normalize_answer(c)} " in said]
-            if named:  # the answer names a label of the episode: the longest one it names
-                out.append(Match(max(named, key=len), 1.0, True))
+            named = named_label(answer, candidates)
+            if named is not None:
+                out.append(Match(named, 1.0, True))
                 continue
             sims = vectors[[row[t] for _, t in runs]] @ vectors[[row[c] for c in candidates]].T  # [runs, labels]
             score = sims + weight * np.array([attention[i].get(c, 0.0) for c in candidates]) if weight else sims
@@ -114,15 +129,6 @@ class Grounder:
             chosen = float(sims[best_run, best_label])
             out.append(Match(candidates[best_label], chosen, False, runs[best_run][0], float(sims.max())))
         return out
-
-    def attention(self, model, batch: Batch, samples: Sequence[QuestionSample]) -> list[dict[str, float]] | None:
-        """The graph path's node attention per question of ``batch`` (``samples``, collated) as label
-        shares, for :meth:`match`; None at ``pointer_weight`` 0 or for a model without question
-        pooling and Q-Former (those ground by text alone)."""
-        path = model.graph_path
-        if not self.params.pointer_weight or path is None or not path.points_at_nodes:
-            return None
-        return attention_shares(path.node_attention(batch.graphs, batch.question_emb).cpu().numpy(), samples)
 
     def ground(self, answer: str, match: Match | None) -> str:
         """The answer with its object replaced by the matched label where the match is close enough

@@ -15,7 +15,7 @@ from dygenc.data.graphs import DropCounts, Question, assemble_episode, episode_l
 from dygenc.data.prompts import PromptBuilder
 from dygenc.data.shards import expand_questions
 from dygenc.errors import DataError
-from dygenc.grounding import Grounder
+from dygenc.grounding import Grounder, node_attention_shares
 from dygenc.model.checkpoint import load_model
 from dygenc.params import GroundingParams, Params, RetrievalParams
 from dygenc.precision import inference_autocast
@@ -115,7 +115,9 @@ class Answerer:
         phrases = self.config.get("answer_phrases", ())
         batch = Collator(table, self.model.config, cap, self.prompts, layouts, draft_phrases=phrases)(samples)
         with self.autocast():
-            attention = self.grounder.attention(self.model, batch, samples)
+            attention = (
+                node_attention_shares(self.model, batch, samples) if self.grounder.params.pointer_weight else None
+            )
             ids = self.model.generate(
                 batch,
                 self.settings.max_new_tokens,

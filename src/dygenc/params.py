@@ -158,6 +158,9 @@ class EvaluateParams:
     compare_retrieval: bool  # also report accuracy with PCST subgraph retrieval
     text_metrics: bool  # BLEU, METEOR, BERTScore of the generated answers
     bertscore_model: str
+    choice_pointer_weight: (
+        float  # multiple choice: + w x the graph path's node attention on the label a choice names (0: the LLM alone)
+    )
 
 
 @dataclass

@@ -26,7 +26,7 @@ from dygenc.data.graphs import episode_labels
 from dygenc.data.prompts import PromptBuilder
 from dygenc.data.shards import QuestionSample, QuestionStream, split_dirs
 from dygenc.evaluation.metrics import METRICS, mark, metric_means, tables, template_tables, text_metrics
-from dygenc.grounding import Grounder
+from dygenc.grounding import Grounder, named_label, node_attention_shares
 from dygenc.io import atomic_dir, atomic_file, write_json
 from dygenc.model.checkpoint import load_model
 from dygenc.model.dygenc import DyGEnc
@@ -51,18 +51,30 @@ def main(args: argparse.Namespace, params: Params) -> None:
     run(params, args.model, args.shards, args.embeddings, args.out, args.metrics, args.plots, args.summary)
 
 
-def choice_scores(model: DyGEnc, batch: Batch, prefix: Prefix) -> list[int | None]:
+def choice_scores(
+    model: DyGEnc,
+    batch: Batch,
+    prefix: Prefix,
+    samples: list[QuestionSample],
+    shares: list[dict[str, float]] | None = None,
+    weight: float = 0.0,
+) -> list[int | None]:
     """STAR's multiple-choice protocol: each choice's mean log-likelihood per token (the answer and
-    the end-of-turn marker) after the same prompt and soft tokens, read from the prompts' cache;
-    per question the index of the best choice (None without choices)."""
+    the end-of-turn marker) after the same prompt and soft tokens, read from the prompts' cache,
+    plus ``weight`` x the share of the question's node attention (``shares``) on the episode label
+    the choice names; per question the index of the best choice (None without choices)."""
     if batch.choice_tokens is None:
         return [None] * batch.size
     best: list[int | None] = [None] * batch.size
     best_score = [float("-inf")] * batch.size
     first: dict[int, int] = {}  # each question's rows are consecutive, its choices in order
     owners = batch.choice_tokens.question_of.tolist()
+    labels = [episode_labels(s.frames) for s in samples] if shares is not None and weight else None
     for row, (question, score) in enumerate(zip(owners, model.choice_logprobs(batch, prefix).tolist())):
         first.setdefault(question, row)
+        if labels is not None:
+            named = named_label(batch.records[question]["choices"][row - first[question]], labels[question])
+            score += weight * shares[question].get(named, 0.0)
         if score > best_score[question]:
             best[question], best_score[question] = row - first[question], score
     return best
@@ -82,12 +94,16 @@ def predict(
     prediction (``generated`` before grounding) and its length in tokens, the episode label it names
     (``grounded_label``, its cosine ``grounding_similarity``), and the best-scoring choice."""
     records, attention = [], []
+    points = grounder.params.pointer_weight or cfg.choice_pointer_weight
     for batch in batches(samples, collate, cfg.batch_size):
+        part = samples[len(records) : len(records) + batch.size]
         with autocast():
-            attention.append(grounder.attention(model, batch, samples[len(records) : len(records) + batch.size]))
+            shares = node_attention_shares(model, batch, part) if points else None
+            attention.append(shares)
             soft = model.soft_tokens(batch)
             prefix = model.prefill(batch, soft)
-            best = choice_scores(model, batch, prefix)  # before decoding, which extends the prefix's cache
+            # before decoding, which extends the prefix's cache
+            best = choice_scores(model, batch, prefix, part, shares, cfg.choice_pointer_weight)
             ids = model.generate(
                 batch, cfg.max_new_tokens, prompts.stop_ids, prompts.pad_id, soft, loop, prefix if loop else None
             )
@@ -240,6 +256,7 @@ def run(
             "grounding": {
                 "enabled": params.grounding.enabled,
                 "pointer_weight": params.grounding.pointer_weight if points else 0.0,
+                "choice_pointer_weight": cfg.choice_pointer_weight if points else 0.0,
                 **grounding_report(records),
             },
         }
