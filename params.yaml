@@ -121,7 +121,7 @@ runtime:                        # how and where the model stages run (align, tra
 grounding:                      # evaluate and answer: the answer's object mapped onto the episode's own node labels
   enabled: true                 # false: the answer as generated (the paper)
   min_similarity: 0.3           # MiniLM cosine a label needs to replace an answer that names no label of the episode
-  pointer_weight: 10.0          # the graph path's node attention beside text similarity in choosing the label (0: text alone; needs question pooling and the Q-Former)
+  pointer_weight: 1.0           # the graph path's node attention beside text similarity in choosing the label (0: text alone; needs question pooling and the Q-Former)
 
 evaluate:
   splits: [test, test_novel_objects, test_novel_verbs, val, val_novel_objects]   # the first is the reported split; val chose the checkpoint and the champion, val_novel_objects grounding's pointer weight
