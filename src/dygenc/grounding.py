@@ -42,7 +42,7 @@ def object_slots(answer: str) -> list[tuple[str, str]]:
 class Match:
     """The episode label an answer names: one it contains (``exact``, similarity 1), else the label
     chosen for one of its final word runs, which ``before`` precedes: the nearest by cosine, or with
-    the graph path's vote the best by text and vote together. ``similarity`` is the chosen label's
+    the graph path's pointer the best by cosine and attention together. ``similarity`` is the chosen label's
     cosine with its run, ``closest`` the highest cosine of any run with any label (whether the answer
     names something like a label at all: what ``grounding.min_similarity`` gates)."""
 

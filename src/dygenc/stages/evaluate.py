@@ -111,7 +111,8 @@ def predict(
         for record, prediction, n, choice in zip(batch.records, prompts.decode(ids), lengths, best):
             mc = record["choices"][choice] if choice is not None else None
             records.append({**record, "prediction": prediction, "answer_tokens": n, "mc_choice": mc})
-    shares = [share for part in attention for share in part] if attention and attention[0] is not None else None
+    pointed = attention and attention[0] is not None  # a model that points, asked to
+    shares = [share for batch_shares in attention for share in batch_shares] if pointed else None
     matches = grounder.match([r["prediction"] for r in records], [episode_labels(s.frames) for s in samples], shares)
     for record, match in zip(records, matches):
         record["generated"] = record["prediction"]
