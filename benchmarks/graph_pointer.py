@@ -39,7 +39,7 @@ from dygenc.data.embeddings import Embedder
 from dygenc.data.graphs import answer_matches, episode_labels
 from dygenc.data.shards import QuestionStream
 from dygenc.evaluation.metrics import STAR_TEMPLATE
-from dygenc.grounding import Grounder, attention_shares, object_slots
+from dygenc.grounding import Grounder, node_attention_shares, object_slots
 from dygenc.io import write_json
 
 WEIGHTS = (0.5, 1.0, 2.0, 100.0)
@@ -54,11 +54,11 @@ def graph_vectors(trained, samples) -> tuple[np.ndarray, list[dict[str, float]]]
     """[Q, text dim] each question's graph vote (unit length), and its node attention as label shares."""
     votes, shares = [], []
     for start in range(0, len(samples), 32):
-        batch = trained.collate(samples[start : start + 32])
+        part = samples[start : start + 32]
+        batch = trained.collate(part)
         with torch.no_grad(), trained.autocast():
             votes.append(graph_vote(trained.model, batch).numpy())
-            weights = trained.model.graph_path.node_attention(batch.graphs, batch.question_emb)
-        shares += attention_shares(weights.numpy(), samples[start : start + 32])
+            shares += node_attention_shares(trained.model, batch, part)
     return np.concatenate(votes), shares
 
 
@@ -84,9 +84,14 @@ def split_rows(trained, grounder: Grounder, split: str, shards: str, predictions
     embed = grounder.embedder.embed
     records = [predictions[split, sample.question.question_id] for sample in samples]
     labels = [episode_labels(sample.frames) for sample in samples]
-    matches = grounder.match([r["generated"] for r in records], labels)
+    generated = [r["generated"] for r in records]
+    matches = grounder.match(generated, labels)
+    pointers = {}  # weight -> every question's answer grounded with the pointer at that weight
+    for weight in POINTER_WEIGHTS:
+        pointer = Grounder(grounder.embedder, replace(grounder.params, pointer_weight=weight))
+        pointers[weight] = [pointer.ground(g, m) for g, m in zip(generated, pointer.match(generated, labels, shares))]
     hits: dict[str, dict[str, list[bool]]] = defaultdict(lambda: defaultdict(list))
-    for sample, record, episode, match, vector, share in zip(samples, records, labels, matches, vectors, shares):
+    for i, (sample, record, episode, match, vector) in enumerate(zip(samples, records, labels, matches, vectors)):
         answers = {"llm": record["prediction"]}
         named = match is not None and match.exact
         for weight, answer in pointed(record["generated"], episode, vector, embed, named).items():
@@ -94,10 +99,8 @@ def split_rows(trained, grounder: Grounder, split: str, shards: str, predictions
         candidates = episode + [f"{phrase} {label}" for phrase in phrases for label in episode]
         if candidates:
             answers["answer by graph"] = candidates[int(np.argmax(unit(embed(candidates)) @ vector))]
-        for weight in POINTER_WEIGHTS:
-            pointer = Grounder(grounder.embedder, replace(grounder.params, pointer_weight=weight))
-            (match,) = pointer.match([record["generated"]], [episode], [share])
-            answers[f"pointer, w {weight}"] = pointer.ground(record["generated"], match)
+        for weight, grounded in pointers.items():
+            answers[f"pointer, w {weight}"] = grounded[i]
         template = STAR_TEMPLATE.match(sample.question.question_id)
         for name, answer in answers.items():
             correct = answer_matches(answer, record["answer"])
