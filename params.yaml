@@ -8,7 +8,7 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
   train_questions: 8000
   val_questions: 400            # early stopping, the best checkpoint, the champion gate
   test_questions: 400           # the reported figures: never used to choose anything
-  novel_questions: 200          # each of test_novel_objects / test_novel_verbs / val_novel_objects: held-out object / verb words (0: none)
+  novel_questions: 200          # each of the four open-vocabulary splits (test_ / val_novel_objects, test_ / val_novel_verbs): held-out object / verb words (0: none)
   questions_per_type: 2         # at most this many questions of each type per episode
 
 prepare:
@@ -20,6 +20,7 @@ prepare:
     test_novel_objects: test_novel_objects   # the sample's open-vocabulary splits (sample.novel_questions)
     test_novel_verbs: test_novel_verbs
     val_novel_objects: val_novel_objects     # chooses settings for unseen objects (the same held-out words)
+    val_novel_verbs: val_novel_verbs         # chooses settings for unseen verbs
   val_fraction: 0.1     # where val and train read one raw split: the share of its videos val takes
   max_graphs: 60        # questions with more unique graphs are dropped from the capped splits
   capped_splits: [train, val]
@@ -122,9 +123,10 @@ grounding:                      # evaluate and answer: the answer's object mappe
   enabled: true                 # false: the answer as generated (the paper)
   min_similarity: 0.3           # MiniLM cosine a label needs to replace an answer that names no label of the episode
   pointer_weight: 1.0           # the graph path's node attention beside text similarity in choosing the label (0: text alone; needs question pooling and the Q-Former)
+  actions: true                 # an answer's verb that no action edge of the episode has takes the action on the edge to the node it names, inflected alike (false: the object alone)
 
 evaluate:
-  splits: [test, test_novel_objects, test_novel_verbs, val, val_novel_objects]   # the first is the reported split; val chose the checkpoint and the champion, val_novel_objects grounding's pointer weight
+  splits: [test, test_novel_objects, test_novel_verbs, val, val_novel_objects, val_novel_verbs]   # the first is the reported split; val chose the checkpoint and the champion, val_novel_objects / val_novel_verbs the grounding settings
   limit_questions: null         # evaluate on the first N questions only (costly variants)
   batch_size: 32
   max_new_tokens: 20

@@ -31,7 +31,7 @@ from dygenc.model.llm import continuation_logprobs
 ALPHAS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5)
 WEIGHTS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)
 POINTER_WEIGHTS = (0.0, 4.0, 8.0, 16.0, 32.0, 100.0)
-SPLITS = ("val", "test", "val_novel_objects", "test_novel_objects", "test_novel_verbs")
+SPLITS = ("val", "test", "val_novel_objects", "test_novel_objects", "val_novel_verbs", "test_novel_verbs")
 
 
 def split_scores(model, collate, shards: str, split: str, temperature: float, autocast) -> dict[str, dict]:
@@ -57,7 +57,7 @@ def split_scores(model, collate, shards: str, split: str, temperature: float, au
             variants = {f"length^{a}": logp[rows[q]].sum(1) / length[rows[q]] ** a for a in ALPHAS}
             variants |= {f"mean + {w} graph": mean + w * cosine[q, choices] for w in WEIGHTS}
             labels = episode_labels(part[q].frames)
-            pointed = torch.tensor([shares[q].get(named_label(c, labels), 0.0) for c in record["choices"]])
+            pointed = torch.tensor([shares[q].share(named_label(c, labels)) for c in record["choices"]])
             variants |= {f"mean + {w} pointer": mean + w * pointed for w in POINTER_WEIGHTS}
             for name, score in variants.items():
                 correct = int(score.argmax()) == int(batch.choice_target[q])

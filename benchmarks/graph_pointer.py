@@ -14,6 +14,9 @@ the episode, embedded by the same text encoder. Rows, open-ended accuracy by the
 - ``pointer, w``: grounding with the graph path's node attention at ``grounding.pointer_weight`` w
   (:class:`~dygenc.grounding.Grounder`, as ``evaluate`` grounds; w 0 is grounding by text alone),
   on the answers as generated;
+- ``pointer + action, attended frame`` / ``latest frame``: grounding as ``evaluate`` does with
+  ``grounding.actions`` (the answer's verb taken from the action edge to the node it names), the
+  action taken from the frame the pointer weighs most for that node, or from the latest frame;
 - ``answer by graph``: the graph path alone, the nearest of the episode's labels and of every
   training answer phrase (``answer_phrases`` of the model) followed by each label; its verbs are the
   training verbs, so it cannot name an unseen one.
@@ -88,8 +91,15 @@ def split_rows(trained, grounder: Grounder, split: str, shards: str, predictions
     matches = grounder.match(generated, labels)
     pointers = {}  # weight -> every question's answer grounded with the pointer at that weight
     for weight in POINTER_WEIGHTS:
-        pointer = Grounder(grounder.embedder, replace(grounder.params, pointer_weight=weight))
-        pointers[weight] = [pointer.ground(g, m) for g, m in zip(generated, pointer.match(generated, labels, shares))]
+        pointer = Grounder.for_model(grounder.embedder, replace(grounder.params, pointer_weight=weight), trained.config)
+        pointers[weight] = [
+            pointer.ground_object(g, m) for g, m in zip(generated, pointer.match(generated, labels, shares))
+        ]
+    actions = Grounder.for_model(grounder.embedder, replace(grounder.params, actions=True), trained.config)
+    acted = {"attended frame": [], "latest frame": []}
+    for sample, text, match, attention in zip(samples, generated, actions.match(generated, labels, shares), shares):
+        acted["attended frame"].append(actions.ground(text, match, sample.frames, attention)[0])
+        acted["latest frame"].append(actions.ground(text, match, sample.frames)[0])
     hits: dict[str, dict[str, list[bool]]] = defaultdict(lambda: defaultdict(list))
     for i, (sample, record, episode, match, vector) in enumerate(zip(samples, records, labels, matches, vectors)):
         answers = {"llm": record["prediction"]}
@@ -101,6 +111,8 @@ def split_rows(trained, grounder: Grounder, split: str, shards: str, predictions
             answers["answer by graph"] = candidates[int(np.argmax(unit(embed(candidates)) @ vector))]
         for weight, grounded in pointers.items():
             answers[f"pointer, w {weight}"] = grounded[i]
+        for frame, grounded in acted.items():
+            answers[f"pointer + action, {frame}"] = grounded[i]
         template = STAR_TEMPLATE.match(sample.question.question_id)
         for name, answer in answers.items():
             correct = answer_matches(answer, record["answer"])
@@ -118,7 +130,7 @@ def main() -> None:
     args = parser.parse_args()
     trained = load(args, ("prompt",))
     embedder = Embedder(trained.config["text_encoder"], trained.config["text_encoder_dtype"])
-    grounder = Grounder(embedder, trained.params.grounding)
+    grounder = Grounder.for_model(embedder, trained.params.grounding, trained.config)
     with open(args.predictions, encoding="utf-8") as lines:
         predictions = {(r["split"], r["question_id"]): r for r in map(json.loads, lines)}
     splits = list(dict.fromkeys(split for split, _ in predictions))

@@ -176,6 +176,7 @@ def test_cli_keeps_each_formats_held_out_split(tmp_path, capsys):
         "STAR_train.json",
         "STAR_val.json",
         "STAR_val_novel_objects.json",
+        "STAR_val_novel_verbs.json",
     ]
 
 

@@ -5,6 +5,7 @@ import pytest
 from conftest import write_star
 
 from dygenc.cli import main
+from dygenc.data.sample import NOVEL_SPLITS as NOVEL
 
 PROJECT_PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
 
@@ -64,7 +65,7 @@ def pipeline(tmp_path_factory):
 
 def test_prepare_writes_split_shards_and_stats(pipeline):
     stats = json.loads((pipeline / "prepare.json").read_text())
-    assert set(stats) == {"train", "val", "test", "test_novel_objects", "test_novel_verbs", "val_novel_objects"}
+    assert set(stats) == {"train", "val", "test", *NOVEL}
     assert stats["train"]["questions"] == 40 and stats["val"]["questions"] == 20 and stats["test"]["questions"] == 20
     assert stats["test_novel_objects"]["questions"] == stats["test_novel_verbs"]["questions"] == 8
     assert stats["test_novel_objects"]["max_graphs_cap"] is None  # test splits are never capped
@@ -95,7 +96,7 @@ def assert_disjoint(members):
 
 def test_the_splits_share_no_video_and_no_question(pipeline):
     members = split_members(pipeline / "shards")
-    assert set(members) == {"train", "val", "test", "test_novel_objects", "test_novel_verbs", "val_novel_objects"}
+    assert set(members) == {"train", "val", "test", *NOVEL}
     assert_disjoint(members)
 
 

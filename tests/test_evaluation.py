@@ -168,7 +168,7 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     )
     saved = json.loads((tmp_path / "metrics" / "eval.json").read_text())
     assert saved == json.loads(json.dumps(result))
-    splits = ["test", "test_novel_objects", "test_novel_verbs", "val", "val_novel_objects"]
+    splits = ["test", "test_novel_objects", "test_novel_verbs", "val", "val_novel_objects", "val_novel_verbs"]
     assert saved["split"] == "test" and saved["splits"] == splits
     test, val = saved["test"], saved["val"]
     for key in ("metrics", "by_type", "shuffled_graphs", "n_questions", "llm_input_tokens", "text", "retrieval"):
@@ -176,7 +176,7 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert {"bleu", "meteor", "bertscore"} <= set(test["text"])
     assert "retrieval" not in val and "text" not in val  # on the reported split only
     four = {"accuracy", "exact_match", "multiple_choice_accuracy", "hedged"}
-    novel = [saved["test_novel_objects"], saved["test_novel_verbs"], saved["val_novel_objects"]]
+    novel = [saved[s] for s in ("test_novel_objects", "test_novel_verbs", "val_novel_objects", "val_novel_verbs")]
     for block in (test, val, *novel):
         assert four <= set(block["metrics"]) and four <= set(block["shuffled_graphs"]["metrics"])
         assert set(block["by_type"]) == four and set(block["shuffled_graphs"]["by_type"]) == four
@@ -187,12 +187,12 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert test["llm_input_tokens"]["graph"] == 2 + 2  # k soft tokens + <graph> and </graph>
     assert test["llm_input_tokens"]["full_text"] > 50
     assert 0 <= test["retrieval"]["nodes_kept"] <= 1
-    assert [b["n_questions"] for b in novel] == [16, 16, 16]
+    assert [b["n_questions"] for b in novel] == [16, 16, 16, 16]
     for block in (test, val, *novel):
         assert block["grounding"]["enabled"] is True  # params.yaml grounds the answers it reports
         assert block["grounding"]["accuracy_grounded"] == block["metrics"]["accuracy"]
     lines = [json.loads(line) for line in (tmp_path / "eval" / "predictions.jsonl").read_text().splitlines()]
-    assert len(lines) == 96 and {"prediction", "answer", "correct", "exact", "hedged", "type"} <= set(lines[0])
+    assert len(lines) == 112 and {"prediction", "answer", "correct", "exact", "hedged", "type"} <= set(lines[0])
     assert {r["split"] for r in lines} == set(splits)
     assert all(r["mc_choice"] in r["choices"] for r in lines)
     assert all(r["prediction"] == r["generated"] for r in lines)  # grounding is off: reported, not applied
@@ -250,6 +250,7 @@ def test_multiple_choice_adds_the_graph_paths_attention_on_the_label_a_choice_na
     import torch
 
     from dygenc.data.graphs import Frame
+    from dygenc.grounding import LabelAttention
     from dygenc.stages.evaluate import choice_scores
 
     frames = [Frame("1", 0.0, Graph(("person", "cup", "kettle", "box"), ((0, 2, "holding"),)))]
@@ -260,7 +261,7 @@ def test_multiple_choice_adds_the_graph_paths_attention_on_the_label_a_choice_na
         records=[{"choices": ["The cup.", "The kettle.", "The box."]}, {"choices": ["Took kettle.", "Took box."]}],
     )
     model = SimpleNamespace(choice_logprobs=lambda batch, prefix: torch.tensor([-1.0, -1.2, -3.0, -0.5, -0.6]))
-    shares = [{"cup": 0.1, "kettle": 0.5, "box": 0.0}, {"kettle": 0.0, "box": 0.2}]
+    shares = [LabelAttention({"cup": {0: 0.1}, "kettle": {0: 0.5}, "box": {0: 0.0}}), LabelAttention({"box": {0: 0.2}})]
     assert choice_scores(model, batch, None, samples, shares, 0.0) == [0, 0]
     assert choice_scores(model, batch, None, samples, shares, 1.0) == [1, 1]
     assert choice_scores(model, batch, None, samples, None, 1.0) == [0, 0]  # no attention: the LLM alone

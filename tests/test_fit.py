@@ -55,6 +55,10 @@ def test_align_then_train_logs_to_mlflow_and_exports_the_model(params, prepared,
     assert phrases and all(
         isinstance(p, str) and p for p in phrases
     )  # the verbs the sample's answers put before labels
+    config = json.loads((tmp_path / "model" / "config.json").read_text())
+    relations = config["relation_labels"]
+    assert "holding" in relations and "take" not in relations  # what grounding never takes for an action
+    assert config["label_free_answers"] == []  # every answer of the sample names an object
     assert json.loads((tmp_path / "train.json").read_text())["run_id"] == result["run_id"]
     assert not (tmp_path / "ckpt" / "resume.json").exists()  # finished: nothing to resume
     client = mlflow.MlflowClient(params.mlflow.tracking_uri)

@@ -112,3 +112,23 @@ def test_answer_phrases_are_what_answers_put_before_a_label_most_frequent_first(
     ]
     assert answer_phrases(answers) == ["put down", "threw"]
     assert answer_phrases(answers, limit=1) == ["put down"]
+
+
+def test_relation_labels_are_the_edge_labels_no_answer_names_as_its_action():
+    from dygenc.data.graphs import Frame, relation_labels, verb_lemmas
+
+    assert verb_lemmas("took") == ("take",) and "lie" in verb_lemmas("lay") and verb_lemmas("the") == ()
+    took = [Frame("1", 0.0, Graph(("person", "cup", "table"), ((0, 1, "holding, take"), (1, 2, "on"))))]
+    sat = [Frame("2", 0.0, Graph(("person", "chair"), ((0, 1, "sitting_on, sit"), (0, 1, "near"))))]
+    questions = [("Took the cup.", took), ("Sat on the chair.", sat), ("The table.", took), (None, sat)]
+    assert relation_labels(questions) == ["holding", "near", "on", "sitting_on"]
+    # an edge label no answer names stays a relation, whatever it looks like
+    assert relation_labels([("The cup.", took)]) == ["holding", "on", "take"]
+
+
+def test_label_free_answers_are_the_answers_naming_no_label_of_their_episode():
+    from dygenc.data.graphs import label_free_answers
+
+    answers = [("Yes", ["cup"]), ("yes.", ["box"]), ("Before", ["cup"]), ("The cup.", ["cup"]), ("", ["cup"])]
+    assert label_free_answers(answers) == ["yes", "before"]
+    assert label_free_answers([("took the cup", ["cup"])]) == [] and label_free_answers(answers, limit=1) == ["yes"]

@@ -2,7 +2,7 @@ import pytest
 
 from dygenc.data.embeddings import Embedder
 from dygenc.data.graphs import Frame, Graph, episode_labels
-from dygenc.grounding import Grounder, object_slots
+from dygenc.grounding import Grounder, LabelAttention, action_edges, inflect_like, names_action, object_slots
 from dygenc.params import GroundingParams
 
 
@@ -30,19 +30,19 @@ def test_episode_labels_leave_out_the_person_and_repeats():
 
 
 def test_an_answer_outside_the_episode_is_mapped_to_its_nearest_label(embedder):
-    grounder = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0))
+    grounder = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True))
     labels = ["washcloth", "screwdriver", "whiteboard"]
     answers = ["Took the towel.", "took towel", "The washcloth.", "rinsed washcloth", "The galaxy."]
     near, bare, exact, verb_phrase, far = grounder.match(answers, [labels] * 5)
     assert near.label == "washcloth" and not near.exact and near.similarity >= 0.3
-    assert grounder.ground(answers[0], near) == "Took the washcloth."
-    assert grounder.ground(answers[1], bare) == "took washcloth"  # the verb stays
+    assert grounder.ground_object(answers[0], near) == "Took the washcloth."
+    assert grounder.ground_object(answers[1], bare) == "took washcloth"  # the verb stays
     # an answer that names a label of its episode is left as generated, verb and all
-    assert exact.exact and grounder.ground(answers[2], exact) == "The washcloth."
-    assert verb_phrase.exact and grounder.ground(answers[3], verb_phrase) == "rinsed washcloth"
+    assert exact.exact and grounder.ground_object(answers[2], exact) == "The washcloth."
+    assert verb_phrase.exact and grounder.ground_object(answers[3], verb_phrase) == "rinsed washcloth"
     # below the threshold the answer stays as generated
-    strict = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=0.0))
-    assert strict.ground(answers[4], far) == "The galaxy."
+    strict = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=0.0, actions=True))
+    assert strict.ground_object(answers[4], far) == "The galaxy."
     assert grounder.match(["The box."], [[]]) == [None]
 
 
@@ -52,7 +52,9 @@ def test_a_located_match_names_the_frames_and_node_ids(embedder):
         Frame("000020", 1.0, Graph(("person", "stove", "kettle"), ((2, 1, "on"),))),
         Frame("000030", 2.0, Graph(("person", "stove"), ())),
     ]
-    (match,) = Grounder(embedder, GroundingParams(True, 0.3, 0.0)).match(["The teapot."], [episode_labels(frames)])
+    (match,) = Grounder(embedder, GroundingParams(True, 0.3, 0.0, True)).match(
+        ["The teapot."], [episode_labels(frames)]
+    )
     located = match.located(frames)
     assert located["label"] == "kettle"
     assert located["frames"] == ["000010", "000020"] and located["node_ids"] == {"000010": 1, "000020": 2}
@@ -62,19 +64,95 @@ def test_the_graph_paths_pointer_chooses_the_label_its_attention_found(embedder)
     """Text similarity alone maps *towel* to *washcloth*; node attention that falls on the
     screwdriver outvotes it at pointer weight 10, not at weight 0; an exact answer stays exact."""
     labels = ["washcloth", "screwdriver", "whiteboard"]
-    attention = [{"washcloth": 0.1, "screwdriver": 0.6, "whiteboard": 0.05}]
-    text_only = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0))
-    pointer = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=10.0))
+    attention = [LabelAttention({"washcloth": {0: 0.1}, "screwdriver": {0: 0.4, 1: 0.2}, "whiteboard": {1: 0.05}})]
+    text_only = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True))
+    pointer = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=10.0, actions=True))
     (plain,) = text_only.match(["took towel"], [labels], attention)
     (pointed,) = pointer.match(["took towel"], [labels], attention)
     assert plain.label == "washcloth" and pointed.label == "screwdriver"
-    assert pointer.ground("took towel", pointed) == "took screwdriver"
+    assert pointer.ground_object("took towel", pointed) == "took screwdriver"
     # the text cosine of the label it chose, and the nearest label's, which min_similarity gates
     assert pointed.similarity < plain.similarity and pointed.closest == pytest.approx(plain.similarity)
-    strict = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=10.0))
+    strict = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=10.0, actions=True))
     (far,) = strict.match(["The galaxy."], [labels], attention)
-    assert far.label == "screwdriver" and strict.ground("The galaxy.", far) == "The galaxy."  # names no object
+    assert far.label == "screwdriver" and strict.ground_object("The galaxy.", far) == "The galaxy."  # names no object
     (unpointed,) = pointer.match(["took towel"], [labels])  # no attention given: text alone
     assert unpointed.label == "washcloth"
     (exact,) = pointer.match(["The whiteboard."], [labels], attention)
     assert exact.exact and exact.label == "whiteboard"
+
+
+def test_an_action_is_an_edge_label_in_a_verbs_base_form_that_no_training_answer_named_a_relation():
+    relations = {"near", "holding"}
+    assert names_action("cut", relations) and names_action("switch on", relations) and names_action("Hide", ())
+    assert not names_action("near", relations)  # a verb, but a relation in training
+    assert not names_action("holding", ()) and not names_action("in_front_of", ()) and not names_action("on", ())
+    assert not names_action("", ())
+
+
+def test_an_action_takes_the_generated_verbs_inflection():
+    assert inflect_like("hide", "held") == "hid" and inflect_like("cut", "held") == "cut"
+    assert inflect_like("switch on", "turned") == "switched on" and inflect_like("scrub", "washed") == "scrubbed"
+    assert inflect_like("grip", "hold") == "grip" and inflect_like("bite", "ate") == "bit"
+    assert inflect_like("shake", "taken") == "shaken"
+    assert inflect_like("set down", "put") == "set down" and inflect_like("seal", "put") == "sealed"  # the past
+
+
+ACTION_FRAMES = [
+    Frame("10", 0.0, Graph(("person", "pillow", "lamp"), ((0, 1, "holding, cut"), (0, 2, "near")))),
+    Frame("20", 1.0, Graph(("person", "pillow"), ((0, 1, "holding"),))),
+    Frame("30", 2.0, Graph(("person", "lamp", "pillow"), ((0, 1, "switch on"), (0, 2, "hide")))),
+]
+
+
+def test_the_action_edges_of_an_episode_and_of_one_node(embedder):
+    assert action_edges(ACTION_FRAMES, {"near", "holding"}) == [(0, "cut"), (2, "switch on"), (2, "hide")]
+    assert action_edges(ACTION_FRAMES, {"near", "holding"}, "pillow") == [(0, "cut"), (2, "hide")]
+    assert action_edges(ACTION_FRAMES, set(), "lamp") == [(0, "near"), (2, "switch on")]
+
+
+def test_an_answers_verb_that_no_action_of_the_episode_has_takes_the_action_on_its_nodes_edge(embedder):
+    """The model wrote a training verb (*held*, *tidied up*, *turned on*) for actions it never saw:
+    the verb becomes the action on the edge to the node the answer names, inflected alike, from the
+    frame the pointer weighs most for that node (the latest without it); a verb the episode has, an
+    answer without a verb and a node without actions stay as they are."""
+    grounder = Grounder(embedder, GroundingParams(True, 0.3, 1.0, True), relations=["near", "holding"])
+    answers = ["Held the pillow.", "tidied up pillow", "Turned on the lamp.", "Cut the pillow.", "The pillow."]
+    labels = [episode_labels(ACTION_FRAMES)] * len(answers)
+    matches = grounder.match(answers, labels)
+    early = LabelAttention({"pillow": {0: 0.5, 2: 0.1}, "lamp": {2: 0.2}})
+    grounded = [grounder.ground(a, m, ACTION_FRAMES) for a, m in zip(answers, matches)]
+    assert [text for text, _ in grounded] == [
+        "Hid the pillow.",  # the latest of the pillow's actions
+        "hid pillow",  # the generated particle goes with its verb
+        "Switched on the lamp.",  # the action's own particle comes with it
+        "Cut the pillow.",  # cut is an action of the episode: the model's choice stands
+        "The pillow.",
+    ]
+    text, action = grounder.ground(answers[0], matches[0], ACTION_FRAMES, early)
+    assert text == "Cut the pillow." and action.action == "cut" and action.frame == 0
+    assert action.located(ACTION_FRAMES) == {"label": "cut", "frame_id": "10"}
+    assert grounded[2][1].located(ACTION_FRAMES) == {"label": "switch on", "frame_id": "30"}
+    assert grounded[3][1] is None and grounded[4][1] is None
+    # off, or for a model that recorded no relations, answers keep their verbs
+    off = Grounder(embedder, GroundingParams(True, 0.3, 1.0, False), relations=["near", "holding"])
+    unknown = Grounder(embedder, GroundingParams(True, 0.3, 1.0, True))
+    for other in (off, unknown):
+        assert other.ground(answers[0], matches[0], ACTION_FRAMES) == ("Held the pillow.", None)
+    # a node with no action edge (the lamp is only near in frame 10) keeps the verb
+    only_near = ACTION_FRAMES[:1]
+    (match,) = grounder.match(["Held the lamp."], [episode_labels(only_near)])
+    assert grounder.ground("Held the lamp.", match, only_near) == ("Held the lamp.", None)
+
+
+def test_an_answer_training_gave_without_a_label_is_never_grounded(embedder):
+    """*before* is 0.33 from *book* by cosine, past the gate: a model whose training answered
+    *before* without naming a label keeps it, and still grounds an answer naming an object."""
+    params = GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True)
+    labels = [["book", "food"]] * 2
+    plain = Grounder(embedder, params)
+    known = Grounder.for_model(embedder, params, {"label_free_answers": ["before", "yes"]})
+    assert all(m is not None for m in plain.match(["Before.", "The novel."], labels))
+    before, novel = known.match(["Before.", "The novel."], labels)
+    assert before is None and known.ground("Before.", before) == ("Before.", None)
+    assert novel.label == "book" and known.ground_object("The novel.", novel) == "The book."

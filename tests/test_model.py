@@ -154,8 +154,10 @@ def test_node_attention_shares_each_questions_attention_among_its_nodes_in_slot_
     features = batch.graphs.x[batch.graphs.slot_nodes, : data.table.dim]
     assert torch.equal(features, data.table.vectors[data.table.rows([label for _, label in rows])].float())
     shares = attention_shares(weights.numpy(), samples)
-    assert [set(s) for s in shares] == [set(episode_labels(q.frames)) for q in samples]  # the person left out
-    assert all(0 < sum(s.values()) <= 1 + 1e-5 for s in shares)
+    assert [set(s.frames) for s in shares] == [set(episode_labels(q.frames)) for q in samples]  # the person left out
+    assert all(0 < sum(s.share(label) for label in s.frames) <= 1 + 1e-5 for s in shares)
+    for s, q in zip(shares, samples):  # frame by frame: a label's share sits in the frames that hold it
+        assert all(label in q.frames[k].graph.nodes for label, by_frame in s.frames.items() for k in by_frame)
     mean_pooled, _ = model_for(tiny_params, data, gnn=dataclasses.replace(tiny_params.model.gnn, pooling="mean"))
     assert not mean_pooled.graph_path.points_at_nodes
 

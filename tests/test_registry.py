@@ -219,7 +219,7 @@ def test_explain_names_the_node_and_the_attended_frames(saved_model):
         {
             "t": 4.0,
             "nodes": [{"id": "p", "label": "person"}, {"id": "k", "label": "kettle"}, {"id": "s", "label": "stove"}],
-            "edges": [{"source": "k", "target": "s", "label": "on"}],
+            "edges": [{"source": "k", "target": "s", "label": "on"}, {"source": "p", "target": "k", "label": "fetch"}],
         }
     )
     (plain,) = answerer.answer(ep)
@@ -229,6 +229,9 @@ def test_explain_names_the_node_and_the_attended_frames(saved_model):
     (out,) = answerer.answer(ep, explain=True)
     node, attended = out["explanation"]["node"], out["explanation"]["attended_frames"]
     assert node["label"] == "kettle" and node["exact"]
+    # no action of the episode is a taking: the verb is the one on the person's edge to the kettle
+    assert out["answer"] == "fetched the kettle" and out["generated"] == "took the kettle"
+    assert out["explanation"]["action"] == {"label": "fetch", "frame_id": node["frames"][-1]}
     assert len(node["frames"]) == 2 and list(node["node_ids"]) == node["frames"]  # the frames holding a kettle
     assert all(isinstance(i, int) and 0 <= i < 3 for i in node["node_ids"].values())
     # three frames, the whole episode, each once: the attention over them sums to one
@@ -246,7 +249,7 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
     model_dir, params = saved_model
     settings = replace(
         AnswerSettings.from_params(params),
-        grounding=GroundingParams(enabled=True, min_similarity=-1.0, pointer_weight=0.0),
+        grounding=GroundingParams(enabled=True, min_similarity=-1.0, pointer_weight=0.0, actions=True),
     )
     answerer = Answerer(model_dir, settings)
     answerer.prompts.decode = lambda ids: ["picked up the teapot", "turned on the coffee maker"][: len(ids)]

@@ -6,6 +6,7 @@ import torch
 
 from dygenc.data.graphs import Frame, Graph, Question
 from dygenc.data.renaming import LabelRenamer, draw_rename_words, rename_sample, rename_text
+from dygenc.data.sample import NOVEL_SPLITS
 from dygenc.data.shards import QuestionSample
 
 
@@ -81,7 +82,7 @@ def test_embed_draws_rename_words_no_split_uses_and_the_collator_embeds_renamed_
     data = SampleData(prepared)
     used = {
         w
-        for split in ("train", "val", "test", "test_novel_objects", "test_novel_verbs", "val_novel_objects")
+        for split in ("train", "val", "test", *NOVEL_SPLITS)
         for s in data.questions(split)
         for t in (s.question.question, *(n for f in s.frames for n in f.graph.nodes))
         for w in re.findall(r"[a-z]+", t.lower())

@@ -170,6 +170,7 @@ NOVEL_SIZES = {
     "test_novel_objects": 60,
     "test_novel_verbs": 60,
     "val_novel_objects": 60,
+    "val_novel_verbs": 60,
 }
 HELD_OUT_OBJECTS = {*NOVEL_OBJECTS, *(w for words in OBJECT_SYNONYMS.values() for w in words)}
 HELD_OUT_VERB_FORMS = {form for forms in NOVEL_VERB_FORMS.values() for form in forms}
@@ -211,6 +212,7 @@ def test_no_held_out_word_appears_in_train_or_val(novel_dir):
         ("test_novel_objects", HELD_OUT_OBJECTS, set(OBJECTS) - {"person"}),
         ("test_novel_verbs", set(NOVEL_VERB_FORMS), set(VERBS)),
         ("val_novel_objects", HELD_OUT_OBJECTS, set(OBJECTS) - {"person"}),
+        ("val_novel_verbs", set(NOVEL_VERB_FORMS), set(VERBS)),
     ):
         episodes = list(read_star(novel_dir, split, DropCounts()))
         assert len({q.question_id for e in episodes for q in e.questions}) == NOVEL_SIZES[split]
@@ -223,7 +225,7 @@ def test_renaming_is_consistent_within_an_episode(novel_dir):
     answer and choices name the episode's own words: an answer names a node (a verb edge) of the
     episode's graphs, and two episodes rename differently."""
     renamings = set()
-    for split in ("test_novel_objects", "test_novel_verbs", "val_novel_objects"):
+    for split in NOVEL_SPLITS:
         records = json.loads((novel_dir / f"STAR_{split}.json").read_text())
         by_video = {e.episode_id: e for e in read_star(novel_dir, split, DropCounts())}
         checked = 0

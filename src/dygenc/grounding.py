@@ -11,23 +11,36 @@ label chosen maximizes (cosine of the run with the label) + w x (the share of th
 attention that the label's nodes take, :meth:`GraphPath.node_attention`), so the node the graph
 path found wins even when the word generated resembles another label, or none. The same match
 tells a robot which node (label, frames, node ids) the answer is about (``dygenc answer --explain``).
+
+With ``grounding.actions`` the answer's verb is grounded too: an answer that starts with a verb
+("Held the pillow.") whose episode has no action edge of that verb (the model wrote a training verb
+for one it never saw) takes the action on the edge from the person to the node it names ("cut"),
+inflected as the generated verb was (*held* is a past tense: *cut*; *hid*, *switched on*). An action is
+an edge label in a verb's base form that the model never saw as a relation (its training edge
+labels no training answer names as its action: ``relation_labels`` of the model's config). Where the
+node has several actions, the one in the frame the pointer weighs most for that node is taken (the
+latest without the pointer).
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from lemminflect import getAllInflections, getInflection
 
 from dygenc.data.batch import Batch, slot_labels
 from dygenc.data.embeddings import Embedder
-from dygenc.data.graphs import PERSON, Frame, normalize_answer
+from dygenc.data.graphs import EDGE_LABEL_SEPARATOR, PERSON, Frame, normalize_answer, verb_lemmas
 from dygenc.data.shards import QuestionSample
 from dygenc.params import GroundingParams
 
 MAX_SLOT_WORDS = 4  # the longest run of final words tried as the answer's object
+ARTICLES = frozenset({"the", "a", "an"})
+# the inflection of a generated verb where several fit (*put*: base, past and participle): the past first
+VERB_TAGS = ("VBD", "VBN", "VB", "VBZ", "VBG")
 
 
 def object_slots(answer: str) -> list[tuple[str, str]]:
@@ -71,40 +84,120 @@ def named_label(text: str, labels: Sequence[str]) -> str | None:
     return max(named, key=len) if named else None
 
 
-def node_attention_shares(model, batch: Batch, samples: Sequence[QuestionSample]) -> list[dict[str, float]] | None:
-    """The graph path's node attention per question of ``batch`` (``samples``, collated) as label
-    shares (:func:`attention_shares`); None for a model without question pooling and Q-Former."""
+@dataclass(frozen=True)
+class LabelAttention:
+    """One question's node attention by episode label: ``frames[label][k]`` is the share of the
+    question's attention that the label's nodes take in frame k (the shares of all labels and
+    frames, the person's aside, sum to at most 1)."""
+
+    frames: dict[str, dict[int, float]]
+
+    def share(self, label: str | None) -> float:
+        """The label's share over all frames (0 for a label the episode lacks, or None)."""
+        return sum(self.frames.get(label, {}).values()) if label is not None else 0.0
+
+
+def node_attention_shares(model, batch: Batch, samples: Sequence[QuestionSample]) -> list[LabelAttention] | None:
+    """The graph path's node attention per question of ``batch`` (``samples``, collated) by label
+    (:func:`attention_shares`); None for a model without question pooling and Q-Former."""
     path = model.graph_path
     if path is None or not path.points_at_nodes:
         return None
     return attention_shares(path.node_attention(batch.graphs, batch.question_emb).cpu().numpy(), samples)
 
 
-def attention_shares(node_attention: np.ndarray, samples: Sequence[QuestionSample]) -> list[dict[str, float]]:
-    """Per question, each label's share of its node attention ([R] rows of
+def attention_shares(node_attention: np.ndarray, samples: Sequence[QuestionSample]) -> list[LabelAttention]:
+    """Per question, each label's share of its node attention frame by frame ([R] rows of
     :meth:`GraphPath.node_attention`, laid out as :func:`slot_labels` says), the person left out."""
-    shares: list[dict[str, float]] = [defaultdict(float) for _ in samples]
-    for (question, label), weight in zip(slot_labels(samples), node_attention.tolist()):
+    frames = [f for s in samples for f in range(len(s.frames)) for _ in s.frames[f].graph.nodes]  # [R]
+    shares: list[dict[str, dict[int, float]]] = [defaultdict(lambda: defaultdict(float)) for _ in samples]
+    for (question, label), frame, weight in zip(slot_labels(samples), frames, node_attention.tolist()):
         if label != PERSON:
-            shares[question][label] += weight
-    return [dict(s) for s in shares]
+            shares[question][label][frame] += weight
+    return [LabelAttention({label: dict(by_frame) for label, by_frame in s.items()}) for s in shares]
+
+
+def names_action(label: str, relations: Collection[str]) -> bool:
+    """Whether an edge label is an action: a verb's base form, alone or with its particle (*cut*,
+    *switch on*), and not one of ``relations`` (*near*); relations written as participles or joined
+    by "_" (*holding*, *in_front_of*) never are."""
+    first = label.split()[0] if label.strip() else ""
+    return bool(first) and label not in relations and "_" not in label and first.lower() in verb_lemmas(first)
+
+
+def action_edges(
+    frames: Sequence[Frame], relations: Collection[str], target: str | None = None
+) -> list[tuple[int, str]]:
+    """(frame index, action) of each action on the episode's edges (a joined label, ``holding, cut``,
+    counts each of its parts), frame by frame; with ``target`` only those from the person to a node
+    labelled ``target``."""
+    out = []
+    for k, frame in enumerate(frames):
+        nodes = frame.graph.nodes
+        for source, dest, joined in frame.graph.edges:
+            if target is None or (nodes[source] == PERSON and nodes[dest] == target):
+                out += [(k, part) for part in joined.split(EDGE_LABEL_SEPARATOR) if names_action(part, relations)]
+    return out
+
+
+def inflect_like(action: str, generated: str) -> str:
+    """``action`` (a base form, with any particle: *switch on*) in the inflection of the generated
+    verb form (*turned*: *switched on*; the past where the form is ambiguous, as *put* is)."""
+    lemmas = verb_lemmas(generated)
+    forms = [getAllInflections(lemma, "VERB") for lemma in lemmas]
+    tags = [tag for tag in VERB_TAGS if any(generated.lower() in f.get(tag, ()) for f in forms)]
+    tag = tags[0] if tags else "VB" if generated.lower() in lemmas else "VBD"
+    verb, *particle = action.split()
+    return " ".join([verb if tag == "VB" else getInflection(verb, tag)[0], *particle])
+
+
+@dataclass
+class ActionMatch:
+    """The action an answer was given: the edge label (``action``) from the person to the answer's
+    node in frame ``frame`` (an index into the question's frames), and the answer rewritten with it."""
+
+    action: str
+    frame: int
+    answer: str
+
+    def located(self, frames: Sequence[Frame]) -> dict:
+        """The action with the frame it was taken from (what a robot acts on)."""
+        return {"label": self.action, "frame_id": frames[self.frame].frame_id}
 
 
 class Grounder:
     """Matches answers to episode labels through the (cached) text encoder."""
 
-    def __init__(self, embedder: Embedder, params: GroundingParams) -> None:
+    def __init__(
+        self,
+        embedder: Embedder,
+        params: GroundingParams,
+        relations: Iterable[str] | None = None,
+        label_free_answers: Iterable[str] = (),
+    ) -> None:
+        """``relations``: the model's training relations (``relation_labels`` of its config); without
+        them (a model saved before they were recorded) answers keep their verbs.
+        ``label_free_answers``: the training answers that name no label (normalized), which are
+        never grounded."""
         self.embedder = embedder
         self.params = params
+        self.relations = frozenset(relations) if relations is not None else None
+        self.label_free = frozenset(label_free_answers)
+
+    @classmethod
+    def for_model(cls, embedder: Embedder, params: GroundingParams, config: dict) -> Grounder:
+        """The grounder of a saved model, with what its config records of its training answers."""
+        return cls(embedder, params, config.get("relation_labels"), config.get("label_free_answers", ()))
 
     def match(
         self,
         answers: Sequence[str],
         labels: Sequence[Sequence[str]],
-        attention: Sequence[dict[str, float]] | None = None,
+        attention: Sequence[LabelAttention] | None = None,
     ) -> list[Match | None]:
-        """Per answer the label of its episode (``labels[i]``) it names; None without labels.
-        ``attention`` (per answer, label -> the share of the question's node attention it takes:
+        """Per answer the label of its episode (``labels[i]``) it names; None without labels, and
+        for an answer the training answers gave without naming a label (*yes*).
+        ``attention`` (per answer, the share of the question's node attention each label takes:
         :func:`attention_shares`) adds the graph path's pointer at ``grounding.pointer_weight``;
         without it, or at weight 0, text similarity alone decides."""
         weight = self.params.pointer_weight if attention is not None else 0.0
@@ -116,7 +209,7 @@ class Grounder:
         row = {t: i for i, t in enumerate(texts)}
         out: list[Match | None] = []
         for i, (answer, runs, candidates) in enumerate(zip(answers, slots, labels)):
-            if not candidates or not runs:
+            if not candidates or not runs or normalize_answer(answer) in self.label_free:
                 out.append(None)
                 continue
             named = named_label(answer, candidates)
@@ -124,16 +217,57 @@ class Grounder:
                 out.append(Match(named, 1.0, True))
                 continue
             sims = vectors[[row[t] for _, t in runs]] @ vectors[[row[c] for c in candidates]].T  # [runs, labels]
-            score = sims + weight * np.array([attention[i].get(c, 0.0) for c in candidates]) if weight else sims
+            score = sims + weight * np.array([attention[i].share(c) for c in candidates]) if weight else sims
             best_run, best_label = np.unravel_index(int(np.argmax(score)), score.shape)
             chosen = float(sims[best_run, best_label])
             out.append(Match(candidates[best_label], chosen, False, runs[best_run][0], float(sims.max())))
         return out
 
-    def ground(self, answer: str, match: Match | None) -> str:
+    def ground_object(self, answer: str, match: Match | None) -> str:
         """The answer with its object replaced by the matched label where the match is close enough
         (whether grounding is on is the caller's choice); else the answer as generated."""
         if match is None or match.exact or match.closest < self.params.min_similarity:
             return answer
         end = "." if answer.rstrip().endswith(".") else ""
         return f"{match.before} {match.label}".strip() + end
+
+    def ground_action(
+        self, answer: str, label: str, frames: Sequence[Frame], attention: LabelAttention | None = None
+    ) -> ActionMatch | None:
+        """The action for an answer that ends with ``label`` and starts with a verb no action edge of
+        the episode has (``grounding.actions``): the action on an edge from the person to ``label``'s
+        node, from the frame ``attention`` weighs most for it (else the latest), inflected as the
+        generated verb; None where the answer keeps its verb."""
+        if not self.params.actions or self.relations is None:
+            return None
+        words = answer.strip().rstrip(".!?,;: ").split()
+        n = len(label.split())
+        if len(words) <= n or normalize_answer(" ".join(words[-n:])) != normalize_answer(label):
+            return None
+        generated = words[0]
+        lemmas = verb_lemmas(generated)
+        if not lemmas or any(a.split()[0] in lemmas for _, a in action_edges(frames, self.relations)):
+            return None
+        candidates = action_edges(frames, self.relations, label)
+        if not candidates:
+            return None
+        weights = attention.frames.get(label, {}) if attention is not None else {}
+        frame, action = max(candidates, key=lambda c: (weights.get(c[0], 0.0), c[0]))
+        verb = inflect_like(action, generated)
+        verb = verb[0].upper() + verb[1:] if generated[0].isupper() else verb
+        kept = [w for w in words[1:-n] if w.lower() in ARTICLES]  # the generated particle goes: the action has its own
+        end = "." if answer.rstrip().endswith(".") else ""
+        return ActionMatch(action, frame, " ".join([verb, *kept, *words[-n:]]) + end)
+
+    def ground(
+        self,
+        answer: str,
+        match: Match | None,
+        frames: Sequence[Frame] = (),
+        attention: LabelAttention | None = None,
+    ) -> tuple[str, ActionMatch | None]:
+        """The answer grounded: its object (:meth:`ground_object`), then its verb on the episode's
+        ``frames`` (:meth:`ground_action`), with the action it was given (None where it kept its verb)."""
+        answer = self.ground_object(answer, match)
+        action = self.ground_action(answer, match.label, frames, attention) if match is not None else None
+        return (action.answer if action is not None else answer), action

@@ -58,8 +58,8 @@ class Answerer:
 
     Labels and questions are embedded with the model's own text encoder through the embedding cache,
     so strings never seen in training work as well as known ones. Answers are grounded in the
-    episode's node labels as ``grounding`` says; ``explain`` adds, to each answer, the node it names
-    and the frames the Q-Former attended most.
+    episode's node labels as ``grounding`` says; ``explain`` adds, to each answer, the node it names,
+    the action edge its verb was grounded in (if it was) and the frames the Q-Former attended most.
     """
 
     ATTENDED_FRAMES = 3  # frames listed by an explanation
@@ -72,7 +72,7 @@ class Answerer:
         self.embedder = Embedder(self.config["text_encoder"], self.config["text_encoder_dtype"])
         self.embedder.load_encoder()  # seconds: paid at load, never by the first new label or answer
         self.autocast = inference_autocast(self.model, settings.precision)
-        self.grounder = Grounder(self.embedder, settings.grounding)
+        self.grounder = Grounder.for_model(self.embedder, settings.grounding, self.config)
 
     def answer(
         self,
@@ -129,17 +129,22 @@ class Answerer:
         labels = [episode_labels(s.frames) for s in samples]
         matches = self.grounder.match(generated, labels, attention)
         out = []
-        for s, answer, match in zip(samples, generated, matches):
+        attention = attention or [None] * len(samples)
+        out, actions = [], []
+        for s, answer, match, attended in zip(samples, generated, matches, attention):
             record = {"episode_id": episode_id, "question": s.question.question, "answer": answer}
+            action = None
             if self.settings.grounding.enabled:
-                record["answer"] = self.grounder.ground(answer, match)
+                record["answer"], action = self.grounder.ground(answer, match, s.frames, attended)
                 record["generated"] = answer
             out.append(record)
+            actions.append(action)
         if explain:
             attended = self.attended_frames(batch, samples)
-            for record, s, match, frames in zip(out, samples, matches, attended):
+            for record, s, match, action, frames in zip(out, samples, matches, actions, attended):
                 record["explanation"] = {
                     "node": match.located(s.frames) if match else None,
+                    "action": action.located(s.frames) if action else None,
                     "attended_frames": frames,
                 }
         return out

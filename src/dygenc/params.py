@@ -146,6 +146,7 @@ class GroundingParams:
     pointer_weight: (
         float  # the graph path's node attention beside text similarity in choosing the label (0: text alone)
     )
+    actions: bool  # an answer's verb that no action of the episode has takes the action on its node's edge (false: the object alone)
 
 
 @dataclass

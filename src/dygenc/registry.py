@@ -103,8 +103,12 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
         for key in ("merge_lora", "greedy_loop", "draft_answers"):
             settings.setdefault(key, False)
         # a model registered before grounding existed answers as it was evaluated: ungrounded;
-        # one registered before the graph path's pointer grounds by text alone
-        grounding = {"pointer_weight": 0.0, **settings.get("grounding", {"enabled": False, "min_similarity": 1.0})}
+        # one registered before the graph path's pointer grounds by text alone, its objects only
+        grounding = {
+            "pointer_weight": 0.0,
+            "actions": False,
+            **settings.get("grounding", {"enabled": False, "min_similarity": 1.0}),
+        }
         settings["grounding"] = GroundingParams(**grounding)
         return Answerer(context.artifacts["model"], AnswerSettings(**settings))
 

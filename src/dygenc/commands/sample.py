@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--format",
         choices=("star", "agqa"),
         default="star",
-        help="star: STAR_{train,val,test,test_novel_objects,test_novel_verbs,val_novel_objects}.json (the embedded sample); agqa: AGQA 2.0's layout (train, test), any size",
+        help="star: STAR_{train,val,test,test_novel_objects,test_novel_verbs,val_novel_objects,val_novel_verbs}.json (the embedded sample); agqa: AGQA 2.0's layout (train, test), any size",
     )
     parser.add_argument("--train-questions", type=int, help="default: sample.train_questions")
     parser.add_argument("--val-questions", type=int, help="STAR format only (default: sample.val_questions)")

@@ -14,6 +14,8 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
+from lemminflect import getAllLemmas
+
 from dygenc.errors import DataError
 
 EDGE_LABEL_SEPARATOR = ", "
@@ -109,6 +111,38 @@ def answer_phrases(answers: Iterable[tuple[str, Sequence[str]]], limit: int = 64
                 counts[answer[: -len(label) - 1].strip()] += 1
                 break
     return [phrase for phrase, _ in counts.most_common(limit)]
+
+
+def label_free_answers(answers: Iterable[tuple[str, Sequence[str]]], limit: int = 256) -> list[str]:
+    """The answers (normalized) that name none of their episode's labels (AGQA's *yes*, *no*,
+    *before*), from (answer, the episode's labels) pairs, most frequent first and at most ``limit``:
+    grounding leaves them as they are."""
+    counts: Counter[str] = Counter()
+    for answer, labels in answers:
+        said = f" {normalize_answer(answer)} "
+        if said.strip() and not any(f" {normalize_answer(label)} " in said for label in labels):
+            counts[said.strip()] += 1
+    return [answer for answer, _ in counts.most_common(limit)]
+
+
+def verb_lemmas(word: str) -> tuple[str, ...]:
+    """The verbs ``word`` is a form of, by lemminflect's dictionary (*took*: take; *lay*: lie, lay)."""
+    return getAllLemmas(word.lower(), "VERB").get("VERB", ())
+
+
+def relation_labels(questions: Iterable[tuple[str | None, Sequence[Frame]]]) -> list[str]:
+    """The edge labels of the episodes of (answer, frames) pairs that no answer names as its action
+    (an answer's first word a form of the label's verb: *took* names ``take``), sorted: the training
+    relations, which grounding never takes for an action (*near*, *on*, *holding*)."""
+    labels: set[str] = set()
+    actions: set[str] = set()
+    for answer, frames in questions:
+        parts = {p for f in frames for *_, joined in f.graph.edges for p in joined.split(EDGE_LABEL_SEPARATOR)}
+        labels |= parts
+        words = (answer or "").split()
+        lemmas = verb_lemmas(words[0]) if words else ()
+        actions |= {p for p in parts if p.split() and p.split()[0] in lemmas}
+    return sorted(labels - actions)
 
 
 @dataclass

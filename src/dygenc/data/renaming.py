@@ -72,7 +72,8 @@ class LabelRenamer:
     batch still encodes each of its graphs once). Whether an episode is renamed is drawn each time
     from numpy's generator, which Lightning seeds; its words are drawn once per episode (seeded by
     ``seed`` and the episode id), so that the renamed strings recur from epoch to epoch and are
-    embedded once: the new strings of every batch cost the text encoder about 1.6x stage 1's time."""
+    embedded once (drawn anew at every renaming, their embedding took stage 1 from 214 s to 528 s at
+    a share of 0.5; drawn once, 266 s at 0.25)."""
 
     def __init__(self, words: Sequence[str], probability: float, seed: int = 0) -> None:
         if not 0 <= probability <= 1:

@@ -315,9 +315,15 @@ NOVEL_VERB_FORMS = {
     "carve": ("carve", "carved", "carved"),
     "lift": ("lift", "lifted", "lifted"),
 }
-# raw split -> what its episodes rename (the other splits rename nothing); val_novel_objects, with
-# the same held-out words, is where a setting for unseen objects is chosen (test_* only report)
-NOVEL_SPLITS = {"test_novel_objects": "objects", "test_novel_verbs": "verbs", "val_novel_objects": "objects"}
+# raw split -> what its episodes rename (the other splits rename nothing); val_novel_objects and
+# val_novel_verbs, with the same held-out words, are where settings for unseen objects and verbs are
+# chosen (test_* only report)
+NOVEL_SPLITS = {
+    "test_novel_objects": "objects",
+    "test_novel_verbs": "verbs",
+    "val_novel_objects": "objects",
+    "val_novel_verbs": "verbs",
+}
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ from dygenc.data.graphs import episode_labels
 from dygenc.data.prompts import PromptBuilder
 from dygenc.data.shards import QuestionSample, QuestionStream, split_dirs
 from dygenc.evaluation.metrics import METRICS, mark, metric_means, tables, template_tables, text_metrics
-from dygenc.grounding import Grounder, named_label, node_attention_shares
+from dygenc.grounding import Grounder, LabelAttention, named_label, node_attention_shares
 from dygenc.io import atomic_dir, atomic_file, write_json
 from dygenc.model.checkpoint import load_model
 from dygenc.model.dygenc import DyGEnc
@@ -56,7 +56,7 @@ def choice_scores(
     batch: Batch,
     prefix: Prefix,
     samples: list[QuestionSample],
-    shares: list[dict[str, float]] | None = None,
+    shares: list[LabelAttention] | None = None,
     weight: float = 0.0,
 ) -> list[int | None]:
     """STAR's multiple-choice protocol: each choice's mean log-likelihood per token (the answer and
@@ -74,7 +74,7 @@ def choice_scores(
         first.setdefault(question, row)
         if labels is not None:
             named = named_label(batch.records[question]["choices"][row - first[question]], labels[question])
-            score += weight * shares[question].get(named, 0.0)
+            score += weight * shares[question].share(named)
         if score > best_score[question]:
             best[question], best_score[question] = row - first[question], score
     return best
@@ -114,20 +114,26 @@ def predict(
     pointed = attention and attention[0] is not None  # a model that points, asked to
     shares = [share for batch_shares in attention for share in batch_shares] if pointed else None
     matches = grounder.match([r["prediction"] for r in records], [episode_labels(s.frames) for s in samples], shares)
-    for record, match in zip(records, matches):
+    for record, sample, match, attended in zip(records, samples, matches, shares or [None] * len(records)):
         record["generated"] = record["prediction"]
-        record["grounded"] = grounder.ground(record["generated"], match)
+        record["grounded"], action = grounder.ground(record["generated"], match, sample.frames, attended)
         if grounder.params.enabled:
             record["prediction"] = record["grounded"]
         record["grounded_label"] = match.label if match else None
         record["grounding_similarity"] = match.similarity if match else None
+        record["grounded_action"] = action.action if action else None
     return mark(records)
 
 
 def grounding_report(records: list[dict]) -> dict:
     """Accuracy and exact match of the answers as generated and as grounded (at
-    ``grounding.min_similarity``, whether or not grounding is on), and the share grounding changed."""
-    out: dict = {"changed": sum(r["grounded"] != r["generated"] for r in records) / max(1, len(records))}
+    ``grounding.min_similarity``, whether or not grounding is on), the share grounding changed and
+    the share whose verb it grounded."""
+    n = max(1, len(records))
+    out: dict = {
+        "changed": sum(r["grounded"] != r["generated"] for r in records) / n,
+        "actions_grounded": sum(r["grounded_action"] is not None for r in records) / n,
+    }
     for name in ("generated", "grounded"):
         means = metric_means(mark([{**r, "prediction": r[name]} for r in records]))
         out[f"accuracy_{name}"] = means["accuracy"]
@@ -199,7 +205,8 @@ def run(
         count_text_tokens=True,
         draft_phrases=config.get("answer_phrases", ()),
     )
-    grounder = Grounder(Embedder(config["text_encoder"], config["text_encoder_dtype"]), params.grounding)
+    encoder = Embedder(config["text_encoder"], config["text_encoder_dtype"])
+    grounder = Grounder.for_model(encoder, params.grounding, config)
     points = model.graph_path is not None and model.graph_path.points_at_nodes  # grounding's pointer applies
     reads_graphs = model.graph_path is not None or model.config.graph_text_in_prompt
     reported = cfg.splits[0]
@@ -258,6 +265,7 @@ def run(
                 "enabled": params.grounding.enabled,
                 "pointer_weight": params.grounding.pointer_weight if points else 0.0,
                 "choice_pointer_weight": cfg.choice_pointer_weight if points else 0.0,
+                "actions": params.grounding.actions and grounder.relations is not None,
                 **grounding_report(records),
             },
         }

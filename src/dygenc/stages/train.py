@@ -18,7 +18,7 @@ from safetensors.torch import load_file
 from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import Embedder, LabelTable
-from dygenc.data.graphs import answer_phrases, episode_labels
+from dygenc.data.graphs import answer_phrases, episode_labels, label_free_answers, relation_labels
 from dygenc.data.prompts import PromptBuilder
 from dygenc.data.renaming import LabelRenamer, label_renamer
 from dygenc.data.shards import QuestionStream, shard_info
@@ -76,10 +76,18 @@ def start_from_alignment(model: DyGEnc, align_dir: Path, table: LabelTable, prom
     return info
 
 
-def training_phrases(shards: str) -> list[str]:
-    """The phrases training answers put before a label (decoding drafts them at answer time)."""
-    stream = QuestionStream(f"{shards.rstrip('/')}/train")
-    return answer_phrases((s.question.answer, episode_labels(s.frames)) for s in stream if s.question.answer)
+def training_vocabulary(shards: str) -> dict[str, list[str]]:
+    """What the model's config records of its training answers: the phrases they put before a label
+    (decoding drafts them at answer time), the answers that name no label and the edge labels they
+    never name as an action (grounding leaves the former alone and never takes the latter for an
+    action)."""
+    samples = [s for s in QuestionStream(f"{shards.rstrip('/')}/train") if s.question.answer]
+    answers = [(s.question.answer, episode_labels(s.frames)) for s in samples]
+    return {
+        "answer_phrases": answer_phrases(answers),
+        "label_free_answers": label_free_answers(answers),
+        "relation_labels": relation_labels((s.question.answer, s.frames) for s in samples),
+    }
 
 
 def _fingerprint(params: Params, align_info: dict, shards: str) -> str:
@@ -221,7 +229,7 @@ def run(
             "text_encoder_dtype": table.dtype,
             "lap_pe_k": data["lap_pe_k"],
             "dataset": data["dataset"],
-            "answer_phrases": training_phrases(shards),
+            **training_vocabulary(shards),
             "mlflow_run_id": logger.run_id,
             "train": result,
         },
