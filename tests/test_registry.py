@@ -258,6 +258,24 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
     assert [o["answer"] for o in out] == ["picked up the kettle", "turned on the espresso machine"]
 
 
+def test_an_episode_may_carry_reference_answers_and_choices_that_name_no_label(saved_model):
+    """The collator embeds a question's answer and choices too: those of an episode's own qa
+    (a robot's logged reference answers) are embedded with its labels, whatever they say."""
+    from dygenc.inference import Answerer, AnswerSettings
+
+    model_dir, params = saved_model
+    answerer = Answerer(model_dir, AnswerSettings.from_params(params))
+    qa = [
+        {
+            "question": "What did the person do with the espresso machine?",
+            "answer": "Switched on the espresso machine.",
+            "choices": ["Switched on the espresso machine.", "Descaled the espresso machine."],
+        }
+    ]
+    (out,) = answerer.answer(episode(qa=qa))
+    assert out["question"] == qa[0]["question"] and isinstance(out["answer"], str)
+
+
 def test_answer_command_end_to_end_and_its_errors(saved_model, tmp_path, capsys):
     model_dir, params = saved_model
     answer = ["--params", str(write_params(tmp_path / "params.yaml", params)), "answer", "--model", str(model_dir)]

@@ -104,7 +104,9 @@ class Answerer:
                 )
         texts = [label for f in prepared.frames for label in f.graph.nodes]
         texts += [label for f in prepared.frames for _, _, label in f.graph.edges]
-        texts += [q.question for q in prepared.questions]
+        texts += [
+            t for q in prepared.questions for t in (q.question, q.answer, *q.choices) if t
+        ]  # answers, choices: the collator's candidates
         unique = list(dict.fromkeys(texts))
         table = LabelTable(self.embedder.encoder_name, unique, self.embedder.embed(unique), self.embedder.dtype)
         pe = np.concatenate([laplacian_pe(f.graph, self.lap_pe_k) for f in prepared.frames])
