@@ -135,12 +135,13 @@ def main() -> None:
         predictions = {(r["split"], r["question_id"]): r for r in map(json.loads, lines)}
     splits = list(dict.fromkeys(split for split, _ in predictions))
     result = {s: split_rows(trained, grounder, s, args.shards, predictions) for s in splits}
-    print(f"{'row':<28}" + "".join(f"{s:>20}" for s in splits))
+    width = max(len(name) for name in result[splits[0]]) + 2
+    print(f"{'row':<{width}}" + "".join(f"{s:>20}" for s in splits))
     for name in result[splits[0]]:
-        print(f"{name:<28}" + "".join(f"{result[s][name]['all']:>20.3f}" for s in splits))
+        print(f"{name:<{width}}" + "".join(f"{result[s][name]['all']:>20.3f}" for s in splits))
     sequence = sorted(k for k in result[splits[0]]["llm"] if k.startswith("Sequence"))
     for name in result[splits[0]]:
-        print(f"{name:<28} {splits[0]} " + ", ".join(f"{k} {result[splits[0]][name][k]:.2f}" for k in sequence))
+        print(f"{name:<{width}} {splits[0]} " + ", ".join(f"{k} {result[splits[0]][name][k]:.2f}" for k in sequence))
     write_json(args.out, {"model": args.model, "splits": result})
     print(f"written to {args.out}")
 
