@@ -381,3 +381,17 @@ def test_serving_answers_and_survives_bad_requests(saved_model, store, tmp_path)
     assert answered.status_code == 200, answered.text
     assert json.loads(answered.text)["predictions"][0]["question"] == hostile
     assert post({"dataframe_records": [{"episode": episode()}]}).status_code == 200  # still serving
+
+
+def test_the_explanation_line_names_the_node_the_action_and_the_attended_frames():
+    from dygenc.commands.answer import explanation_line
+
+    node = {"label": "pillow", "similarity": 1.0, "exact": True, "frames": ["10", "30"], "node_ids": {"10": 1, "30": 2}}
+    attended = [{"frame_id": "30", "weight": 0.6}, {"frame_id": "10", "weight": 0.4}]
+    explanation = {"node": node, "action": {"label": "hide", "frame_id": "30"}, "attended_frames": attended}
+    assert explanation_line(explanation) == (
+        "node 'pillow' (cosine 1.00) in frames 10#1, 30#2; action 'hide' in frame 30; "
+        "attended frames: 30 (0.60), 10 (0.40)"
+    )
+    kept_verb = {"node": node, "action": None, "attended_frames": []}
+    assert explanation_line(kept_verb) == "node 'pillow' (cosine 1.00) in frames 10#1, 30#2; attended frames: none"

@@ -23,7 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--explain",
         action="store_true",
-        help="with each answer, the episode node it names (label, frames, node ids) and the frames attended most",
+        help="with each answer, the episode node it names (label, frames, node ids), the action edge its verb "
+        "was grounded in and the frames attended most",
     )
     parser.add_argument("--format", choices=("text", "jsonl"), default="text")
 
@@ -50,13 +51,15 @@ def main(args: argparse.Namespace, params: Params) -> None:
 
 
 def explanation_line(explanation: dict) -> str:
-    """One line: the node the answer names (label, cosine, node id per frame) and the frames attended."""
-    node = explanation["node"]
+    """One line: the node the answer names (label, cosine, node id per frame), the action its verb was
+    grounded in (if it was) and the frames attended."""
+    node, action = explanation["node"], explanation.get("action")
     named = (
         f"node {node['label']!r} (cosine {node['similarity']:.2f}) in frames "
         + ", ".join(f"{frame}#{i}" for frame, i in node["node_ids"].items())
         if node
         else "no node"
     )
+    acted = f"; action {action['label']!r} in frame {action['frame_id']}" if action else ""
     attended = ", ".join(f"{f['frame_id']} ({f['weight']:.2f})" for f in explanation["attended_frames"])
-    return f"{named}; attended frames: {attended or 'none'}"
+    return f"{named}{acted}; attended frames: {attended or 'none'}"
