@@ -83,6 +83,7 @@ align:                          # stage 1: graph path alone against answer embed
   episode_batches: true         # batches of whole episodes: each graph encoded once for all its questions
   flip_pe_signs: true           # random Laplacian-PE signs per graph while training (false: the signs of prepare)
   rename_labels: 0.0            # share of training episodes whose objects are renamed on the fly to random words (0: the paper; needs embed.rename_words)
+  rename_verbs: 0.0             # share of training episodes whose actions are renamed on the fly to random verbs, in every inflection (0: the paper; needs embed.rename_words)
 
 train:                          # stage 2: the whole model
   epochs: 3                     # each a quarter of the training split (limit_train_batches)
@@ -101,6 +102,7 @@ train:                          # stage 2: the whole model
   episode_batches: true
   flip_pe_signs: true
   rename_labels: 0.0            # share of training episodes whose objects are renamed on the fly to random words (0: the paper; needs embed.rename_words)
+  rename_verbs: 0.0             # share of training episodes whose actions are renamed on the fly to random verbs, in every inflection (0: the paper; needs embed.rename_words)
   val_accuracy_questions: 64    # greedy accuracy on the first N validation questions each epoch
   val_max_new_tokens: 12
   limit_train_batches: 0.25     # fraction of each epoch: validation and early stopping after each quarter (0.125 gave test accuracy 0.72, 0.25 gives 0.77)

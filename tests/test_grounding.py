@@ -1,8 +1,8 @@
 import pytest
 
 from dygenc.data.embeddings import Embedder
-from dygenc.data.graphs import Frame, Graph, episode_labels
-from dygenc.grounding import Grounder, LabelAttention, action_edges, inflect_like, names_action, object_slots
+from dygenc.data.graphs import Frame, Graph, action_edges, episode_labels, inflect_like, names_action
+from dygenc.grounding import Grounder, LabelAttention, object_slots
 from dygenc.params import GroundingParams
 
 

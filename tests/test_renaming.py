@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from dygenc.data.graphs import Frame, Graph, Question
-from dygenc.data.renaming import LabelRenamer, draw_rename_words, rename_sample, rename_text
+from dygenc.data.graphs import Frame, Graph, Question, action_edges
+from dygenc.data.renaming import LabelRenamer, draw_rename_words, is_verb, label_renamer, rename_sample, rename_text
 from dygenc.data.sample import NOVEL_SPLITS
-from dygenc.data.shards import QuestionSample
+from dygenc.data.shards import QuestionSample, training_vocabulary
+from dygenc.errors import ParamsError
 
 
 def sample(episode: str = "e1", question_id: str = "q1") -> QuestionSample:
@@ -42,6 +43,54 @@ def test_a_renamed_question_is_consistent_across_graphs_question_answer_and_choi
     assert out.question.answer == "kettle"
     assert out.question.choices == ["kettle", "workbench", "doorway", "box"]  # whole words only
     assert rename_text("The table.", mapping) == "The workbench."
+
+
+def acted(episode: str = "e1") -> QuestionSample:
+    frames = [
+        Frame("1", 0.0, Graph(("person", "cup", "table"), ((0, 1, "holding, throw"), (1, 2, "on")))),
+        Frame("2", 1.0, Graph(("person", "cup"), ((0, 1, "holding, put"),))),
+    ]
+    q = Question(
+        "q1",
+        "What happened after the person threw the cup?",
+        answer="Put down the cup.",
+        choices=["Put down the cup.", "Threw the cup.", "Throwing the cup."],
+    )
+    return QuestionSample(episode, q, frames, [0.0, 1.0], [np.zeros((3, 4), dtype=np.float32)] * 2)
+
+
+def test_a_renamed_action_takes_a_new_verb_on_its_edges_and_in_every_inflection_of_the_texts():
+    out = rename_sample(acted(), {"cup": "zebra"}, {"throw": "picket", "put": "believe"})
+    assert [f.graph.edges for f in out.frames] == [
+        ((0, 1, "holding, picket"), (1, 2, "on")),
+        ((0, 1, "holding, believe"),),
+    ]
+    assert out.question.question == "What happened after the person picketed the zebra?"
+    # the particle stays; an ambiguous form (put: base, past, participle) takes the past, as grounding does
+    assert out.question.answer == "Believed down the zebra."
+    assert out.question.choices == ["Believed down the zebra.", "Picketed the zebra.", "Picketing the zebra."]
+    assert is_verb("picket") and is_verb("believe") and not is_verb("zebra") and not is_verb("the")
+
+
+def test_the_renamer_renames_an_episodes_actions_to_verbs_and_never_its_relations():
+    np.random.seed(0)
+    words = ["picket", "believe", "report", "admit", "select", "cheer", "zebra", "walrus", "kettle"]
+    renamer = LabelRenamer(words, 0.0, 0, 1.0, relations=["holding", "on"])
+    assert renamer.verbs == words[:6]
+    (out,) = renamer([acted()])
+    labels = {p for f in out.frames for *_, label in f.graph.edges for p in label.split(", ")}
+    assert {"holding", "on"} <= labels and labels - {"holding", "on"} <= set(renamer.verbs) and len(labels) == 4
+    assert [f.graph.nodes for f in out.frames] == [f.graph.nodes for f in acted().frames]  # objects stay
+    again, other = renamer([acted()])[0], LabelRenamer(words, 0.0, 1, 1.0, ["holding", "on"])([acted()])[0]
+    assert (again.frames, again.question) == (out.frames, out.question) and other.frames != out.frames
+    # a relation the training answers never named as an action is not one: throw stays without relations given
+    (unnamed,) = LabelRenamer(words, 0.0, 0, 1.0, relations=["holding", "on", "throw"])([acted()])
+    assert "throw" in unnamed.frames[0].graph.edges[0][2]
+    assert label_renamer(words, "train", 0.0, 0.0, "emb") is None
+    with pytest.raises(ParamsError, match="train.rename_verbs=0.5 renames actions to the verbs .* hold none"):
+        label_renamer(["zebra", "walrus"], "train", 0.0, 0.5, "emb")
+    with pytest.raises(ParamsError, match="align.rename_verbs=0.5 .* set embed.rename_words"):
+        label_renamer([], "align", 0.0, 0.5, "emb")
 
 
 def test_the_renamer_renames_whole_episodes_or_nothing():
@@ -103,6 +152,20 @@ def test_embed_draws_rename_words_no_split_uses_and_the_collator_embeds_renamed_
     assert torch.allclose(batch.question_emb, torch.from_numpy(embedder.embed([e.question.question for e in expected])))
     nodes = [n for e in expected for f in e.frames for n in f.graph.nodes]
     assert set(nodes) - {"person"} <= set(table.rename_words)
+
+    # renamed actions: edge labels the table lacks, embedded on the fly like the renamed texts
+    relations = training_vocabulary(prepared["shards"])["relation_labels"]
+    verbs = LabelRenamer(table.rename_words, 0.0, 0, 1.0, relations)
+    assert verbs.verbs and set(verbs.verbs) < set(table.rename_words)
+    acting = [s for s in samples if action_edges(s.frames, relations)]
+    renamed = verbs(acting)
+    graphs = {(s.episode_id, f.frame_id, f.graph): f.graph for s in renamed for f in s.frames}  # each once, as batched
+    edges = [label for g in graphs.values() for *_, label in g.edges]
+    new = [label for label in dict.fromkeys(edges) if label not in table.index]
+    assert acting and new  # "holding, <verb>"
+    batch = Collator(table, project_params(**TINY_MODEL).model, 256, rename=verbs, embedder=embedder)(acting)
+    assert batch.graphs.edge_attr.shape[0] == len(edges)
+    assert torch.allclose(batch.graphs.edge_attr[:, : table.dim], torch.from_numpy(embedder.embed(edges)), atol=1e-6)
 
 
 def test_train_refuses_renaming_without_rename_words(prepared, tiny_params, tmp_path):

@@ -84,13 +84,19 @@ GRIDS: dict[str, dict[str, dict]] = {
         "grounding by text": {"grounding.enabled": True, "grounding.pointer_weight": 0.0, "grounding.actions": False},
         "grounding with the pointer": {"grounding.enabled": True, "grounding.actions": False},
         "pointer + the action's verb": {"grounding.enabled": True, "grounding.actions": True},
+        "verb renaming + pointer + action": {
+            "embed.rename_words": 5000,
+            "train.rename_verbs": 0.5,
+            "grounding.enabled": True,
+            "grounding.actions": True,
+        },
         "stage-1 renaming + pointer": {
             "embed.rename_words": 5000,
             "align.rename_labels": 0.5,
             "grounding.enabled": True,
             "grounding.actions": False,
         },
-        "all": {**_RENAMING, "model.subgraph_text.enabled": True, "grounding.enabled": True},
+        "all": {**_RENAMING, "train.rename_verbs": 0.5, "model.subgraph_text.enabled": True, "grounding.enabled": True},
     },
 }
 NOVEL_SPLITS = ("test_novel_objects", "test_novel_verbs")

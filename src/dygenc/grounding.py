@@ -25,22 +25,19 @@ latest without the pointer).
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Collection, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from lemminflect import getAllInflections, getInflection
 
 from dygenc.data.batch import Batch, slot_labels
 from dygenc.data.embeddings import Embedder
-from dygenc.data.graphs import EDGE_LABEL_SEPARATOR, PERSON, Frame, normalize_answer, verb_lemmas
+from dygenc.data.graphs import PERSON, Frame, action_edges, inflect_like, normalize_answer, verb_lemmas
 from dygenc.data.shards import QuestionSample
 from dygenc.params import GroundingParams
 
 MAX_SLOT_WORDS = 4  # the longest run of final words tried as the answer's object
 ARTICLES = frozenset({"the", "a", "an"})
-# the inflection of a generated verb where several fit (*put*: base, past and participle): the past first
-VERB_TAGS = ("VBD", "VBN", "VB", "VBZ", "VBG")
 
 
 def object_slots(answer: str) -> list[tuple[str, str]]:
@@ -115,40 +112,6 @@ def attention_shares(node_attention: np.ndarray, samples: Sequence[QuestionSampl
         if label != PERSON:
             shares[question][label][frame] += weight
     return [LabelAttention({label: dict(by_frame) for label, by_frame in s.items()}) for s in shares]
-
-
-def names_action(label: str, relations: Collection[str]) -> bool:
-    """Whether an edge label is an action: a verb's base form, alone or with its particle (*cut*,
-    *switch on*), and not one of ``relations`` (*near*); relations written as participles or joined
-    by "_" (*holding*, *in_front_of*) never are."""
-    first = label.split()[0] if label.strip() else ""
-    return bool(first) and label not in relations and "_" not in label and first.lower() in verb_lemmas(first)
-
-
-def action_edges(
-    frames: Sequence[Frame], relations: Collection[str], target: str | None = None
-) -> list[tuple[int, str]]:
-    """(frame index, action) of each action on the episode's edges (a joined label, ``holding, cut``,
-    counts each of its parts), frame by frame; with ``target`` only those from the person to a node
-    labelled ``target``."""
-    out = []
-    for k, frame in enumerate(frames):
-        nodes = frame.graph.nodes
-        for source, dest, joined in frame.graph.edges:
-            if target is None or (nodes[source] == PERSON and nodes[dest] == target):
-                out += [(k, part) for part in joined.split(EDGE_LABEL_SEPARATOR) if names_action(part, relations)]
-    return out
-
-
-def inflect_like(action: str, generated: str) -> str:
-    """``action`` (a base form, with any particle: *switch on*) in the inflection of the generated
-    verb form (*turned*: *switched on*; the past where the form is ambiguous, as *put* is)."""
-    lemmas = verb_lemmas(generated)
-    forms = [getAllInflections(lemma, "VERB") for lemma in lemmas]
-    tags = [tag for tag in VERB_TAGS if any(generated.lower() in f.get(tag, ()) for f in forms)]
-    tag = tags[0] if tags else "VB" if generated.lower() in lemmas else "VBD"
-    verb, *particle = action.split()
-    return " ".join([verb if tag == "VB" else getInflection(verb, tag)[0], *particle])
 
 
 @dataclass

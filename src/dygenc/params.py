@@ -79,6 +79,7 @@ class AlignParams:
     episode_batches: bool  # batches of whole episodes: each graph encoded once for all its questions
     flip_pe_signs: bool  # random Laplacian-PE signs per graph while training
     rename_labels: float  # share of training episodes whose objects are renamed to random words (0: the paper)
+    rename_verbs: float  # share of training episodes whose actions are renamed to random verbs (0: the paper)
 
 
 @dataclass
@@ -101,6 +102,7 @@ class TrainParams:
     episode_batches: bool
     flip_pe_signs: bool
     rename_labels: float  # share of training episodes whose objects are renamed to random words (0: the paper)
+    rename_verbs: float  # share of training episodes whose actions are renamed to random verbs (0: the paper)
     val_accuracy_questions: int  # greedy accuracy on the first N validation questions per epoch
     val_max_new_tokens: int
     limit_train_batches: float  # fraction of each epoch to train on (costly variants)

@@ -103,8 +103,8 @@ class Collator:
     ~1,000 tokens a question. With ``model.subgraph_text`` each question's PCST subgraph of its episode
     follows its soft tokens as text (its tokens count as graph tokens). ``flip_pe_signs`` (training) flips each graph's Laplacian eigenvectors
     by random signs, which are arbitrary (Dwivedi et al.). ``rename`` (training) renames the objects
-    of some episodes to random words first; strings the table lacks (the renamed questions, answers
-    and choices) are then embedded through ``embedder``. Sequences longer than ``max_graphs`` are
+    (and actions) of some episodes to random words first; strings the table lacks (the renamed
+    questions, answers, choices and edge labels) are then embedded through ``embedder``. Sequences longer than ``max_graphs`` are
     refused here, naming the question, rather than running out of memory later.
     """
 
@@ -189,7 +189,7 @@ class Collator:
         graph_of: dict[tuple, int] = {}
         first_node: list[int] = []  # of each distinct graph
         slot_nodes, slot_index = [], []
-        node_rows, edge_rows, pes, edges, node_graph = [], [], [], [], []
+        node_rows, edge_labels, pes, edges, node_graph = [], [], [], [], []
         m = max(len(s.frames) for s in samples)
         sequence = torch.full((len(samples), m), -1, dtype=torch.long)
         t_norm = torch.zeros((len(samples), m), dtype=torch.float32)
@@ -206,7 +206,7 @@ class Collator:
                     if self.flip_pe_signs:
                         pe = pe * np.random.choice((-1.0, 1.0), pe.shape[1]).astype(np.float32)
                     pes.append(pe)
-                    edge_rows += self._rows([label for _, _, label in graph.edges], sample)
+                    edge_labels += [label for _, _, label in graph.edges]
                     edges += [(s + offset, d + offset) for s, d, _ in graph.edges]
                     offset += len(graph.nodes)
                 sequence[b, slot] = graph_of[key]
@@ -219,7 +219,9 @@ class Collator:
         return GraphBatch(
             x=torch.cat([vectors[node_rows], pe], dim=1),
             edge_index=torch.tensor(edges, dtype=torch.long).reshape(-1, 2).t().contiguous(),
-            edge_attr=torch.cat([vectors[edge_rows], torch.zeros(len(edge_rows), pe.shape[1])], dim=1),
+            edge_attr=torch.cat(
+                [self._vectors(edge_labels, samples[0]), torch.zeros(len(edge_labels), pe.shape[1])], dim=1
+            ),
             node_graph=torch.tensor(node_graph, dtype=torch.long),
             sequence=sequence,
             t_norm=t_norm,

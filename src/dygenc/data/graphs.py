@@ -2,7 +2,10 @@
 
 One graph builder (:class:`GraphBuilder`) turns a frame's objects and labelled relations into a
 :class:`Graph`; one preprocessing function (:func:`select_frames`) applies the paper's rules (drop
-empty graphs, drop consecutive duplicates, keep original times, normalize per question).
+empty graphs, drop consecutive duplicates, keep original times, normalize per question). What the
+labels say is read here too: which edge labels are actions (a verb's base form that the training
+answers name, :func:`action_edges`) and how a verb inflects (lemminflect), for grounding and
+renaming alike.
 """
 
 from __future__ import annotations
@@ -11,14 +14,16 @@ import functools
 import re
 import string
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 
-from lemminflect import getAllLemmas
+from lemminflect import getAllInflections, getAllLemmas, getInflection
 
 from dygenc.errors import DataError
 
 EDGE_LABEL_SEPARATOR = ", "
+# the inflection of a verb form where several fit (*put*: base, past and participle): the past first
+VERB_TAGS = ("VBD", "VBN", "VB", "VBZ", "VBG")
 
 
 @dataclass(frozen=True)
@@ -143,6 +148,45 @@ def relation_labels(questions: Iterable[tuple[str | None, Sequence[Frame]]]) -> 
         lemmas = verb_lemmas(words[0]) if words else ()
         actions |= {p for p in parts if p.split() and p.split()[0] in lemmas}
     return sorted(labels - actions)
+
+
+def names_action(label: str, relations: Collection[str]) -> bool:
+    """Whether an edge label is an action: a verb's base form, alone or with its particle (*cut*,
+    *switch on*), and not one of ``relations`` (*near*); relations written as participles or joined
+    by "_" (*holding*, *in_front_of*) never are."""
+    first = label.split()[0] if label.strip() else ""
+    return bool(first) and label not in relations and "_" not in label and first.lower() in verb_lemmas(first)
+
+
+def action_edges(
+    frames: Sequence[Frame], relations: Collection[str], target: str | None = None
+) -> list[tuple[int, str]]:
+    """(frame index, action) of each action on the episode's edges (a joined label, ``holding, cut``,
+    counts each of its parts), frame by frame; with ``target`` only those from the person to a node
+    labelled ``target``."""
+    out = []
+    for k, frame in enumerate(frames):
+        nodes = frame.graph.nodes
+        for source, dest, joined in frame.graph.edges:
+            if target is None or (nodes[source] == PERSON and nodes[dest] == target):
+                out += [(k, part) for part in joined.split(EDGE_LABEL_SEPARATOR) if names_action(part, relations)]
+    return out
+
+
+def inflect_like(action: str, generated: str) -> str:
+    """``action`` (a base form, with any particle: *switch on*) in the inflection of the generated
+    verb form (*turned*: *switched on*; the past where the form is ambiguous, as *put* is)."""
+    lemmas = verb_lemmas(generated)
+    forms = [getAllInflections(lemma, "VERB") for lemma in lemmas]
+    tags = [tag for tag in VERB_TAGS if any(generated.lower() in f.get(tag, ()) for f in forms)]
+    tag = tags[0] if tags else "VB" if generated.lower() in lemmas else "VBD"
+    verb, *particle = action.split()
+    return " ".join([verb if tag == "VB" else getInflection(verb, tag)[0], *particle])
+
+
+def verb_forms(verb: str) -> set[str]:
+    """Every inflection of ``verb`` (a base form) lemminflect knows, the base form included."""
+    return {verb} | {form for forms in getAllInflections(verb, "VERB").values() for form in forms}
 
 
 @dataclass

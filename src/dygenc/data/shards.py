@@ -25,7 +25,15 @@ import numpy as np
 import torch
 
 from dygenc.data.embeddings import laplacian_pe
-from dygenc.data.graphs import Episode, Question, normalize_times
+from dygenc.data.graphs import (
+    Episode,
+    Question,
+    answer_phrases,
+    episode_labels,
+    label_free_answers,
+    normalize_times,
+    relation_labels,
+)
 from dygenc.errors import DataError
 from dygenc.io import atomic_dir
 
@@ -307,3 +315,17 @@ class QuestionStream(torch.utils.data.IterableDataset):
 def _expand_all(source: Iterable[tuple[Episode, np.ndarray]]) -> Iterator[QuestionSample]:
     for episode, pe in source:
         yield from expand_questions(episode, pe)
+
+
+def training_vocabulary(shards: str | Path) -> dict[str, list[str]]:
+    """What the training split's answers say of its labels, recorded in the model's config: the
+    phrases they put before a label (decoding drafts them at answer time), the answers that name no
+    label and the edge labels they never name as an action (grounding leaves the former alone;
+    grounding and verb renaming never take the latter for an action)."""
+    samples = [s for s in QuestionStream(f"{str(shards).rstrip('/')}/train") if s.question.answer]
+    answers = [(s.question.answer, episode_labels(s.frames)) for s in samples]
+    return {
+        "answer_phrases": answer_phrases(answers),
+        "label_free_answers": label_free_answers(answers),
+        "relation_labels": relation_labels((s.question.answer, s.frames) for s in samples),
+    }

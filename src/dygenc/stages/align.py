@@ -22,7 +22,7 @@ from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import Embedder, LabelTable
 from dygenc.data.renaming import label_renamer
-from dygenc.data.shards import shard_info
+from dygenc.data.shards import shard_info, training_vocabulary
 from dygenc.io import atomic_dir, write_json
 from dygenc.model.dygenc import GraphPath
 from dygenc.params import Params, flatten, to_dict
@@ -78,7 +78,10 @@ def run(
         table = LabelTable.load(embeddings)
         data = shard_info(shards)
         feature_dim = table.dim + data["lap_pe_k"]
-        rename = label_renamer(table.rename_words, cfg.rename_labels, "align.rename_labels", embeddings, cfg.seed)
+        relations = training_vocabulary(shards)["relation_labels"] if cfg.rename_verbs else ()
+        rename = label_renamer(
+            table.rename_words, "align", cfg.rename_labels, cfg.rename_verbs, embeddings, relations, cfg.seed
+        )
         train_collate = Collator(
             table,
             model,

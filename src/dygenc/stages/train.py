@@ -18,10 +18,9 @@ from safetensors.torch import load_file
 from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import Embedder, LabelTable
-from dygenc.data.graphs import answer_phrases, episode_labels, label_free_answers, relation_labels
 from dygenc.data.prompts import PromptBuilder
 from dygenc.data.renaming import LabelRenamer, label_renamer
-from dygenc.data.shards import QuestionStream, shard_info
+from dygenc.data.shards import shard_info, training_vocabulary
 from dygenc.errors import DataError
 from dygenc.io import load_json, write_json
 from dygenc.model.checkpoint import assert_same_architecture, build_model, save_model
@@ -67,27 +66,15 @@ def start_from_alignment(model: DyGEnc, align_dir: Path, table: LabelTable, prom
         raise DataError(
             f"stage 1 in {align_dir} used text encoder {info['text_encoder']!r}, the embeddings {table.encoder!r}"
         )
-    short = [t for t in table.texts if len(t.split()) <= 4]  # labels and answers: what soft tokens stand for
+    # labels and answers: what soft tokens stand for (label renaming's words are neither)
+    renaming = set(table.rename_words)
+    short = [t for t in table.texts if len(t.split()) <= 4 and t not in renaming]
     model.init_from_alignment(
         load_file(str(align_dir / align_stage.WEIGHTS)),
         table.vectors[table.rows(short)],
         [prompts.plain(t) for t in short],
     )
     return info
-
-
-def training_vocabulary(shards: str) -> dict[str, list[str]]:
-    """What the model's config records of its training answers: the phrases they put before a label
-    (decoding drafts them at answer time), the answers that name no label and the edge labels they
-    never name as an action (grounding leaves the former alone and never takes the latter for an
-    action)."""
-    samples = [s for s in QuestionStream(f"{shards.rstrip('/')}/train") if s.question.answer]
-    answers = [(s.question.answer, episode_labels(s.frames)) for s in samples]
-    return {
-        "answer_phrases": answer_phrases(answers),
-        "label_free_answers": label_free_answers(answers),
-        "relation_labels": relation_labels((s.question.answer, s.frames) for s in samples),
-    }
 
 
 def _fingerprint(params: Params, align_info: dict, shards: str) -> str:
@@ -115,7 +102,10 @@ def run(
     params.check_choices(["model", "runtime"])  # before any work: this stage reads both sections whole
     L.seed_everything(t.seed, workers=True)
     table = LabelTable.load(embeddings)
-    rename = label_renamer(table.rename_words, t.rename_labels, "train.rename_labels", embeddings, t.seed)
+    vocabulary = training_vocabulary(shards)
+    rename = label_renamer(
+        table.rename_words, "train", t.rename_labels, t.rename_verbs, embeddings, vocabulary["relation_labels"], t.seed
+    )
     data = shard_info(shards)
     feature_dim = table.dim + data["lap_pe_k"]
     model, tokenizer = build_model(
@@ -229,7 +219,7 @@ def run(
             "text_encoder_dtype": table.dtype,
             "lap_pe_k": data["lap_pe_k"],
             "dataset": data["dataset"],
-            **training_vocabulary(shards),
+            **vocabulary,
             "mlflow_run_id": logger.run_id,
             "train": result,
         },
