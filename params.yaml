@@ -124,7 +124,7 @@ runtime:                        # how and where the model stages run (align, tra
 grounding:                      # evaluate and answer: the answer's object mapped onto the episode's own node labels
   enabled: true                 # false: the answer as generated (the paper)
   min_similarity: 0.3           # MiniLM cosine a label needs to replace an answer that names no label of the episode
-  pointer_weight: 1.0           # the graph path's node attention beside text similarity in choosing the label (0: text alone; needs question pooling and the Q-Former)
+  pointer_weight: 3.0           # the graph path's node attention beside text similarity in choosing the label (0: text alone; needs question pooling and the Q-Former)
   actions: true                 # an answer's verb that no action edge of the episode has takes the action on the edge to the node it names, inflected alike (false: the object alone)
 
 evaluate:
