@@ -148,11 +148,14 @@ class LabelRenamer:
             if sample.episode_id not in mappings:
                 labels = episode_labels(sample.frames)
                 renamed = np.random.random() < self.probability and len(labels) <= len(self.words)
-                actions = list(dict.fromkeys(a for _, a in action_edges(sample.frames, self.relations)))
-                acted = np.random.random() < self.verb_probability and len(actions) <= len(self.verbs)
+                # drawn only when verbs are renamed: renaming objects alone keeps its random stream
+                acted = bool(self.verb_probability) and np.random.random() < self.verb_probability
+                actions = (
+                    list(dict.fromkeys(a for _, a in action_edges(sample.frames, self.relations))) if acted else []
+                )
                 mappings[sample.episode_id] = (
                     self.words_for(sample.episode_id, labels) if renamed else {},
-                    self.verbs_for(sample.episode_id, actions) if acted else {},
+                    self.verbs_for(sample.episode_id, actions) if acted and len(actions) <= len(self.verbs) else {},
                 )
             objects, verbs = mappings[sample.episode_id]
             out.append(rename_sample(sample, objects, verbs) if objects or verbs else sample)

@@ -322,10 +322,13 @@ def training_vocabulary(shards: str | Path) -> dict[str, list[str]]:
     phrases they put before a label (decoding drafts them at answer time), the answers that name no
     label and the edge labels they never name as an action (grounding leaves the former alone;
     grounding and verb renaming never take the latter for an action)."""
-    samples = [s for s in QuestionStream(f"{str(shards).rstrip('/')}/train") if s.question.answer]
-    answers = [(s.question.answer, episode_labels(s.frames)) for s in samples]
+    train = f"{str(shards).rstrip('/')}/train"
+
+    def answered() -> Iterator[QuestionSample]:  # streamed once per list: a full-size split never sits in memory
+        return (s for s in QuestionStream(train) if s.question.answer)
+
     return {
-        "answer_phrases": answer_phrases(answers),
-        "label_free_answers": label_free_answers(answers),
-        "relation_labels": relation_labels((s.question.answer, s.frames) for s in samples),
+        "answer_phrases": answer_phrases((s.question.answer, episode_labels(s.frames)) for s in answered()),
+        "label_free_answers": label_free_answers((s.question.answer, episode_labels(s.frames)) for s in answered()),
+        "relation_labels": relation_labels((s.question.answer, s.frames) for s in answered()),
     }

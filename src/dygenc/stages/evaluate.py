@@ -205,8 +205,9 @@ def run(
         count_text_tokens=True,
         draft_phrases=config.get("answer_phrases", ()),
     )
-    encoder = Embedder(config["text_encoder"], config["text_encoder_dtype"])
-    grounder = Grounder.for_model(encoder, params.grounding, config)
+    grounder = Grounder.for_model(
+        Embedder(config["text_encoder"], config["text_encoder_dtype"]), params.grounding, config
+    )
     points = model.graph_path is not None and model.graph_path.points_at_nodes  # grounding's pointer applies
     reads_graphs = model.graph_path is not None or model.config.graph_text_in_prompt
     reported = cfg.splits[0]
