@@ -156,6 +156,7 @@ stages:
       - src/dygenc/precision.py
       - src/dygenc/retrieval.py
       - src/dygenc/tracking.py
+      - src/dygenc/translation.py
       - src/dygenc/stages/evaluate.py
       - src/dygenc/evaluation/metrics.py
       - src/dygenc/evaluation/metrics   # BLEU / METEOR / BERTScore, loaded as local evaluate modules
@@ -164,6 +165,7 @@ stages:
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
       - src/dygenc/model/checkpoint.py
       - src/dygenc/model/config.py
@@ -177,6 +179,7 @@ stages:
       - evaluate
       - retrieval
       - grounding
+      - translation
       - runtime.precision
       - runtime.attn_implementation
       - runtime.merge_lora
@@ -225,12 +228,14 @@ stages:
       - src/dygenc/registry.py
       - src/dygenc/retrieval.py
       - src/dygenc/tracking.py
+      - src/dygenc/translation.py
       - src/dygenc/stages/register.py
       - src/dygenc/data/batch.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/episodes.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
       - src/dygenc/model/checkpoint.py
       - src/dygenc/model/config.py
@@ -244,6 +249,7 @@ stages:
       - registry
       - retrieval
       - grounding
+      - translation
       - evaluate.max_new_tokens
       - runtime.precision
       - runtime.attn_implementation

@@ -127,6 +127,11 @@ grounding:                      # evaluate and answer: the answer's object mappe
   pointer_weight: 3.0           # the graph path's node attention beside text similarity in choosing the label (0: text alone; needs question pooling and the Q-Former)
   actions: true                 # an answer's verb that no action edge of the episode has takes the action on the edge to the node it names, inflected alike (false: the object alone)
 
+translation:                    # evaluate and answer: an episode's labels no training episode has renamed to training labels the model knows, and back in its answer
+  objects: true                 # a node label no training episode has takes the most similar training label the episode does not use (false: the paper)
+  actions: true                 # an action no training episode has takes the most similar training action the episode does not use (false: the paper)
+  context_weight: 1.0           # similarity: MiniLM cosine + w x the share of what the label is seen with on the person's edges (relations, actions, objects) that the training label was seen with (0: the cosine alone)
+
 evaluate:
   splits: [test, test_novel_objects, test_novel_verbs, val, val_novel_objects, val_novel_verbs]   # the first is the reported split; val chose the checkpoint and the champion, val_novel_objects / val_novel_verbs the grounding settings
   limit_questions: null         # evaluate on the first N questions only (costly variants)

@@ -48,6 +48,21 @@ def object_slots(answer: str) -> list[tuple[str, str]]:
     return [(" ".join(words[:i]), " ".join(words[i:])) for i in range(max(0, len(words) - MAX_SLOT_WORDS), len(words))]
 
 
+def with_verb(answer: str, action: str, object_words: int = 0) -> str:
+    """``answer`` with its first word (a verb form) replaced by ``action`` in that form's inflection
+    and capitalization; with ``object_words`` n, the words between the verb and the answer's last n
+    (its object) but the articles go (the generated particle: the action has its own)."""
+    words = answer.strip().rstrip(".!?,;: ").split()
+    generated = words[0]
+    verb = inflect_like(action, generated)
+    verb = verb[0].upper() + verb[1:] if generated[0].isupper() else verb
+    middle = words[1 : len(words) - object_words]
+    if object_words:
+        middle = [w for w in middle if w.lower() in ARTICLES]
+    end = "." if answer.rstrip().endswith(".") else ""
+    return " ".join([verb, *middle, *words[len(words) - object_words :]]) + end
+
+
 @dataclass
 class Match:
     """The episode label an answer names: one it contains (``exact``, similarity 1), else the label
@@ -216,11 +231,7 @@ class Grounder:
             return None
         weights = attention.frames.get(label, {}) if attention is not None else {}
         frame, action = max(candidates, key=lambda c: (weights.get(c[0], 0.0), c[0]))
-        verb = inflect_like(action, generated)
-        verb = verb[0].upper() + verb[1:] if generated[0].isupper() else verb
-        kept = [w for w in words[1:-n] if w.lower() in ARTICLES]  # the generated particle goes: the action has its own
-        end = "." if answer.rstrip().endswith(".") else ""
-        return ActionMatch(action, frame, " ".join([verb, *kept, *words[-n:]]) + end)
+        return ActionMatch(action, frame, with_verb(answer, action, n))
 
     def ground(
         self,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -17,9 +17,10 @@ from dygenc.data.shards import expand_questions
 from dygenc.errors import DataError
 from dygenc.grounding import Grounder, node_attention_shares
 from dygenc.model.checkpoint import load_model
-from dygenc.params import GroundingParams, Params, RetrievalParams
+from dygenc.params import GroundingParams, Params, RetrievalParams, TranslationParams
 from dygenc.precision import inference_autocast
 from dygenc.retrieval import retrieve
+from dygenc.translation import Translator
 
 
 @dataclass
@@ -29,6 +30,7 @@ class AnswerSettings:
 
     retrieval: RetrievalParams
     grounding: GroundingParams
+    translation: TranslationParams
     max_new_tokens: int
     max_graphs: int
     attn_implementation: str
@@ -43,6 +45,7 @@ class AnswerSettings:
         return cls(
             params.retrieval,
             params.grounding,
+            params.translation,
             params.evaluate.max_new_tokens,
             r.max_graphs,
             r.attn_implementation,
@@ -60,6 +63,8 @@ class Answerer:
     so strings never seen in training work as well as known ones. Answers are grounded in the
     episode's node labels as ``grounding`` says; ``explain`` adds, to each answer, the node it names,
     the action edge its verb was grounded in (if it was) and the frames the Q-Former attended most.
+    The model is asked in its training labels where ``translation`` says (:mod:`dygenc.translation`);
+    answers and explanations are in the episode's own.
     """
 
     ATTENDED_FRAMES = 3  # frames listed by an explanation
@@ -73,6 +78,7 @@ class Answerer:
         self.embedder.load_encoder()  # seconds: paid at load, never by the first new label or answer
         self.autocast = inference_autocast(self.model, settings.precision)
         self.grounder = Grounder.for_model(self.embedder, settings.grounding, self.config)
+        self.translator = Translator.for_model(self.embedder, settings.translation, self.config)
 
     def answer(
         self,
@@ -102,24 +108,22 @@ class Answerer:
                     f"{where}: episode {episode_id} has {len(q.frame_ids)} distinct graphs, more than the model's cap "
                     f"runtime.max_graphs={cap}"
                 )
-        texts = [label for f in prepared.frames for label in f.graph.nodes]
-        texts += [label for f in prepared.frames for _, _, label in f.graph.edges]
-        texts += [
-            t for q in prepared.questions for t in (q.question, q.answer, *q.choices) if t
-        ]  # answers, choices: the collator's candidates
-        unique = list(dict.fromkeys(texts))
-        table = LabelTable(self.embedder.encoder_name, unique, self.embedder.embed(unique), self.embedder.dtype)
         pe = np.concatenate([laplacian_pe(f.graph, self.lap_pe_k) for f in prepared.frames])
         samples = list(expand_questions(prepared, pe))
+        asked, translations = self.translator(samples)
+        texts = [label for s in asked for f in s.frames for label in f.graph.nodes]
+        texts += [label for s in asked for f in s.frames for _, _, label in f.graph.edges]
+        questions = [s.question for s in asked]  # answers, choices: the collator's candidates
+        texts += [t for q in questions for t in (q.question, q.answer, *q.choices) if t]
+        unique = list(dict.fromkeys(texts))
+        table = LabelTable(self.embedder.encoder_name, unique, self.embedder.embed(unique), self.embedder.dtype)
         if self.settings.retrieval.enabled if retrieval is None else retrieval:
-            samples = [retrieve(s, table, self.settings.retrieval) for s in samples]
+            asked = [retrieve(s, table, self.settings.retrieval) for s in asked]
         layouts = Collator.answering_layouts(self.settings.greedy_loop and self.settings.draft_answers)
         phrases = self.config.get("answer_phrases", ())
-        batch = Collator(table, self.model.config, cap, self.prompts, layouts, draft_phrases=phrases)(samples)
+        batch = Collator(table, self.model.config, cap, self.prompts, layouts, draft_phrases=phrases)(asked)
         with self.autocast():
-            attention = (
-                node_attention_shares(self.model, batch, samples) if self.grounder.params.pointer_weight else None
-            )
+            attention = node_attention_shares(self.model, batch, asked) if self.grounder.params.pointer_weight else None
             ids = self.model.generate(
                 batch,
                 self.settings.max_new_tokens,
@@ -128,26 +132,28 @@ class Answerer:
                 loop=self.settings.greedy_loop,
             )
         generated = self.prompts.decode(ids)
-        labels = [episode_labels(s.frames) for s in samples]
-        matches = self.grounder.match(generated, labels, attention)
-        out = []
+        matches = self.grounder.match(generated, [episode_labels(s.frames) for s in asked], attention)
         attention = attention or [None] * len(samples)
-        out, actions = [], []
-        for s, answer, match, attended in zip(samples, generated, matches, attention):
-            record = {"episode_id": episode_id, "question": s.question.question, "answer": answer}
+        out, nodes, actions = [], [], []
+        for own, s, t, answer, match, attended in zip(samples, asked, translations, generated, matches, attention):
+            label = match.label if match else None  # in the labels the model was asked in
+            record = {"episode_id": episode_id, "question": own.question.question, "answer": t.restore(answer, label)}
             action = None
             if self.settings.grounding.enabled:
-                record["answer"], action = self.grounder.ground(answer, match, s.frames, attended)
-                record["generated"] = answer
+                grounded, action = self.grounder.ground(answer, match, s.frames, attended)
+                record["answer"], record["generated"] = t.restore(grounded, label), record["answer"]
             out.append(record)
-            actions.append(action)
+            nodes.append(replace(match, label=t.label(label)).located(own.frames) if match else None)
+            actions.append(replace(action, action=t.action(action.action)).located(own.frames) if action else None)
         if explain:
-            attended = self.attended_frames(batch, samples)
-            for record, s, match, action, frames in zip(out, samples, matches, actions, attended):
+            attended = self.attended_frames(batch, asked)
+            for record, t, node, action, frames in zip(out, translations, nodes, actions, attended):
+                translated = {"objects": t.objects, "actions": t.actions}
                 record["explanation"] = {
-                    "node": match.located(s.frames) if match else None,
-                    "action": action.located(s.frames) if action else None,
+                    "node": node,
+                    "action": action,
                     "attended_frames": frames,
+                    "translated": translated,
                 }
         return out
 

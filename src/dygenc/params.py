@@ -152,6 +152,15 @@ class GroundingParams:
 
 
 @dataclass
+class TranslationParams:
+    """Episodes' unseen labels renamed to training labels before answering, and back in the answer."""
+
+    objects: bool  # a node label no training episode has takes the most similar free training label (false: the paper)
+    actions: bool  # an action no training episode has takes the most similar free training action (false: the paper)
+    context_weight: float  # similarity = cosine + w x the share of what the label is seen with that the training label was (0: the cosine alone)
+
+
+@dataclass
 class EvaluateParams:
     splits: list[str]  # the first is reported (test); the others beside it (val, which chose the model)
     limit_questions: int | None  # evaluate on the first N questions only (costly variants)
@@ -246,6 +255,7 @@ class Params:
     runtime: RuntimeParams
     retrieval: RetrievalParams
     grounding: GroundingParams
+    translation: TranslationParams
     evaluate: EvaluateParams
     mlflow: MLflowParams
     registry: RegistryParams

@@ -95,7 +95,7 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
     @staticmethod
     def _load(context):
         from dygenc.inference import Answerer, AnswerSettings
-        from dygenc.params import GroundingParams, RetrievalParams
+        from dygenc.params import GroundingParams, RetrievalParams, TranslationParams
 
         settings = load_json(context.artifacts["answering"])
         settings["retrieval"] = RetrievalParams(**settings["retrieval"])
@@ -110,6 +110,9 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
             **settings.get("grounding", {"enabled": False, "min_similarity": 1.0}),
         }
         settings["grounding"] = GroundingParams(**grounding)
+        # one registered before translation asks in the episode's own labels
+        no_translation = {"objects": False, "actions": False, "context_weight": 0.0}
+        settings["translation"] = TranslationParams(**settings.get("translation", no_translation))
         return Answerer(context.artifacts["model"], AnswerSettings(**settings))
 
     def predict(self, context, model_input: Any, params: dict | None = None) -> list[dict]:

@@ -52,7 +52,8 @@ def main(args: argparse.Namespace, params: Params) -> None:
 
 def explanation_line(explanation: dict) -> str:
     """One line: the node the answer names (label, cosine, node id per frame), the action its verb was
-    grounded in (if it was) and the frames attended."""
+    grounded in (if it was), the frames attended and the episode's labels the model was asked about
+    in training labels (if any)."""
     node, action = explanation["node"], explanation.get("action")
     named = (
         f"node {node['label']!r} (cosine {node['similarity']:.2f}) in frames "
@@ -62,4 +63,9 @@ def explanation_line(explanation: dict) -> str:
     )
     acted = f"; action {action['label']!r} in frame {action['frame_id']}" if action else ""
     attended = ", ".join(f"{f['frame_id']} ({f['weight']:.2f})" for f in explanation["attended_frames"])
-    return f"{named}{acted}; attended frames: {attended or 'none'}"
+    translated = explanation.get("translated") or {}
+    pairs = [
+        f"{own} as {known!r}" for kind in ("objects", "actions") for own, known in translated.get(kind, {}).items()
+    ]
+    asked = f"; asked with {', '.join(pairs)}" if pairs else ""
+    return f"{named}{acted}; attended frames: {attended or 'none'}{asked}"

@@ -173,6 +173,27 @@ def action_edges(
     return out
 
 
+def label_contexts(
+    frames: Sequence[Frame], relations: Collection[str]
+) -> tuple[dict[str, set[str]], dict[str, set[str]]]:
+    """What each label of a graph sequence is seen with on the person's edges: (node label -> the
+    edge labels from the person to it, relations and actions; action -> the node labels it acts on
+    and the labels beside it on its edges)."""
+    objects: dict[str, set[str]] = {}
+    actions: dict[str, set[str]] = {}
+    for frame in frames:
+        nodes = frame.graph.nodes
+        for source, dest, joined in frame.graph.edges:
+            if nodes[source] != PERSON:
+                continue
+            parts = joined.split(EDGE_LABEL_SEPARATOR)
+            objects.setdefault(nodes[dest], set()).update(parts)
+            for part in parts:
+                if names_action(part, relations):
+                    actions.setdefault(part, set()).update([nodes[dest], *(p for p in parts if p != part)])
+    return objects, actions
+
+
 def inflect_like(action: str, generated: str) -> str:
     """``action`` (a base form, with any particle: *switch on*) in the inflection of the generated
     verb form (*turned*: *switched on*; the past where the form is ambiguous, as *put* is)."""

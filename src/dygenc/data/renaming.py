@@ -70,19 +70,24 @@ def is_verb(word: str) -> bool:
 
 
 def rename_sample(
-    sample: QuestionSample, mapping: dict[str, str], verbs: dict[str, str] | None = None
+    sample: QuestionSample,
+    mapping: dict[str, str],
+    verbs: dict[str, str] | None = None,
+    whole_labels: bool = False,
 ) -> QuestionSample:
     """One question with its node labels (``mapping``) and action labels (``verbs``: action -> a
     verb) renamed in its graphs, question, answer and choices (times and structure unchanged, so
     its Laplacian PE stays valid). A renamed action's first word is the new verb, its particle
-    stays (*switch on* → *grab on*); in the texts every form of the old verb takes the new verb's
-    form of the same inflection (as grounding inflects: the past where a form is ambiguous)."""
+    stays (*switch on* → *grab on*), or with ``whole_labels`` the new label replaces the old
+    whole (*set down* → *put*: translation into training actions); in the texts every form of the
+    old verb takes the new verb's form of the same inflection (as grounding inflects: the past
+    where a form is ambiguous)."""
     verbs = verbs or {}
     words = dict(mapping)
     for old, new in verbs.items():
         verb = old.split()[0]
         words.update({form: inflect_like(new, form) for form in verb_forms(verb)})
-    edges = {old: " ".join([new, *old.split()[1:]]) for old, new in verbs.items()}
+    edges = {old: new if whole_labels else " ".join([new, *old.split()[1:]]) for old, new in verbs.items()}
 
     def graph(g: Graph) -> Graph:
         renamed = tuple(

@@ -26,10 +26,12 @@ import torch
 
 from dygenc.data.embeddings import laplacian_pe
 from dygenc.data.graphs import (
+    PERSON,
     Episode,
     Question,
     answer_phrases,
     episode_labels,
+    label_contexts,
     label_free_answers,
     normalize_times,
     relation_labels,
@@ -317,18 +319,30 @@ def _expand_all(source: Iterable[tuple[Episode, np.ndarray]]) -> Iterator[Questi
         yield from expand_questions(episode, pe)
 
 
-def training_vocabulary(shards: str | Path) -> dict[str, list[str]]:
-    """What the training split's answers say of its labels, recorded in the model's config: the
-    phrases they put before a label (decoding drafts them at answer time), the answers that name no
+def training_vocabulary(shards: str | Path) -> dict:
+    """What the training split says of its labels, recorded in the model's config: the phrases its
+    answers put before a label (decoding drafts them at answer time), the answers that name no
     label and the edge labels they never name as an action (grounding leaves the former alone;
-    grounding and verb renaming never take the latter for an action)."""
+    grounding and verb renaming never take the latter for an action), and its node labels and
+    actions with what each is seen with (what translation renames an episode's unseen ones to)."""
     train = f"{str(shards).rstrip('/')}/train"
 
     def answered() -> Iterator[QuestionSample]:  # streamed once per list: a full-size split never sits in memory
         return (s for s in QuestionStream(train) if s.question.answer)
 
+    relations = relation_labels((s.question.answer, s.frames) for s in answered())
+    objects: dict[str, set[str]] = {}
+    actions: dict[str, set[str]] = {}
+    for sample in QuestionStream(train):
+        for label in episode_labels(sample.frames):
+            objects.setdefault(label, set())
+        for known, seen in zip((objects, actions), label_contexts(sample.frames, relations)):
+            for label, context in seen.items():
+                known.setdefault(label, set()).update(context)
     return {
         "answer_phrases": answer_phrases((s.question.answer, episode_labels(s.frames)) for s in answered()),
         "label_free_answers": label_free_answers((s.question.answer, episode_labels(s.frames)) for s in answered()),
-        "relation_labels": relation_labels((s.question.answer, s.frames) for s in answered()),
+        "relation_labels": relations,
+        "object_contexts": {label: sorted(objects[label]) for label in sorted(objects) if label != PERSON},
+        "action_contexts": {label: sorted(actions[label]) for label in sorted(actions)},
     }

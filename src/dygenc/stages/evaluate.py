@@ -16,7 +16,8 @@ import itertools
 import json
 import random
 import time
-from dataclasses import replace
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from dygenc.data.batch import Batch, Collator
@@ -35,6 +36,7 @@ from dygenc.params import EvaluateParams, Params
 from dygenc.precision import inference_autocast
 from dygenc.retrieval import RetrievalStats, retrieve
 from dygenc.tracking import log_datasets, tracking_uri
+from dygenc.translation import Translator
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -80,49 +82,84 @@ def choice_scores(
     return best
 
 
-def predict(
-    model: DyGEnc,
-    prompts: PromptBuilder,
-    collate: Collator,
-    samples: list[QuestionSample],
-    cfg: EvaluateParams,
-    autocast,
-    loop: bool,
-    grounder: Grounder,
-) -> list[dict]:
-    """One record per question: its ids, type, categories, answer, token counts, the greedy
-    prediction (``generated`` before grounding) and its length in tokens, the episode label it names
-    (``grounded_label``, its cosine ``grounding_similarity``), and the best-scoring choice."""
-    records, attention = [], []
-    points = grounder.params.pointer_weight or cfg.choice_pointer_weight
-    for batch in batches(samples, collate, cfg.batch_size):
-        part = samples[len(records) : len(records) + batch.size]
-        with autocast():
-            shares = node_attention_shares(model, batch, part) if points else None
-            attention.append(shares)
-            soft = model.soft_tokens(batch)
-            prefix = model.prefill(batch, soft)
-            # before decoding, which extends the prefix's cache
-            best = choice_scores(model, batch, prefix, part, shares, cfg.choice_pointer_weight)
-            ids = model.generate(
-                batch, cfg.max_new_tokens, prompts.stop_ids, prompts.pad_id, soft, loop, prefix if loop else None
-            )
-        lengths = [next((i for i, t in enumerate(row) if t in prompts.stop_ids), len(row)) for row in ids.tolist()]
-        for record, prediction, n, choice in zip(batch.records, prompts.decode(ids), lengths, best):
-            mc = record["choices"][choice] if choice is not None else None
-            records.append({**record, "prediction": prediction, "answer_tokens": n, "mc_choice": mc})
-    pointed = attention and attention[0] is not None  # a model that points, asked to
-    shares = [share for batch_shares in attention for share in batch_shares] if pointed else None
-    matches = grounder.match([r["prediction"] for r in records], [episode_labels(s.frames) for s in samples], shares)
-    for record, sample, match, attended in zip(records, samples, matches, shares or [None] * len(records)):
-        record["generated"] = record["prediction"]
-        record["grounded"], action = grounder.ground(record["generated"], match, sample.frames, attended)
-        if grounder.params.enabled:
-            record["prediction"] = record["grounded"]
-        record["grounded_label"] = match.label if match else None
-        record["grounding_similarity"] = match.similarity if match else None
-        record["grounded_action"] = action.action if action else None
-    return mark(records)
+@dataclass
+class Evaluator:
+    """A saved model with what evaluation answers it with: its prompts, a collator of the answering
+    layouts (and choices), its grounder and its translator."""
+
+    model: DyGEnc
+    prompts: PromptBuilder
+    collate: Collator
+    grounder: Grounder
+    translator: Translator
+    autocast: Callable
+    config: dict  # the model folder's record
+
+    @classmethod
+    def load(cls, params: Params, model_dir: str, embeddings: str) -> Evaluator:
+        runtime = params.runtime
+        model, tokenizer, config = load_model(model_dir, runtime.attn_implementation, runtime.merge_lora)
+        embedder = Embedder(config["text_encoder"], config["text_encoder_dtype"])
+        translator = Translator.for_model(embedder, params.translation, config)
+        prompts = PromptBuilder(tokenizer, model.config.system_prompt)
+        collate = Collator(
+            LabelTable.load(embeddings),
+            model.config,
+            runtime.max_graphs,
+            prompts,
+            Collator.answering_layouts(runtime.greedy_loop and runtime.draft_answers, choices=True),
+            count_text_tokens=True,
+            embedder=embedder if translator else None,  # translated questions are new strings
+            draft_phrases=config.get("answer_phrases", ()),
+        )
+        grounder = Grounder.for_model(embedder, params.grounding, config)
+        return cls(model, prompts, collate, grounder, translator, inference_autocast(model, runtime.precision), config)
+
+    def predict(self, samples: list[QuestionSample], cfg: EvaluateParams, loop: bool) -> list[dict]:
+        """One record per question: its ids, type, categories, answer, token counts, the greedy
+        prediction (``generated`` before grounding) and its length in tokens, the episode label it
+        names (``grounded_label``, its cosine ``grounding_similarity``), and the best-scoring choice.
+        The model answers the questions as the translator translates them; records tell them in
+        their own labels."""
+        model, prompts, grounder = self.model, self.prompts, self.grounder
+        asked, translations = self.translator(samples)
+        records, attention = [], []
+        points = grounder.params.pointer_weight or cfg.choice_pointer_weight
+        for batch in batches(asked, self.collate, cfg.batch_size):
+            part = asked[len(records) : len(records) + batch.size]
+            with self.autocast():
+                shares = node_attention_shares(model, batch, part) if points else None
+                attention.append(shares)
+                soft = model.soft_tokens(batch)
+                prefix = model.prefill(batch, soft)
+                # before decoding, which extends the prefix's cache
+                best = choice_scores(model, batch, prefix, part, shares, cfg.choice_pointer_weight)
+                ids = model.generate(
+                    batch, cfg.max_new_tokens, prompts.stop_ids, prompts.pad_id, soft, loop, prefix if loop else None
+                )
+            lengths = [next((i for i, t in enumerate(r) if t in prompts.stop_ids), len(r)) for r in ids.tolist()]
+            for record, prediction, n, choice in zip(batch.records, prompts.decode(ids), lengths, best):
+                own = samples[len(records)].question  # the question in its own labels
+                texts = {"question": own.question, "answer": own.answer, "choices": own.choices}
+                mc = own.choices[choice] if choice is not None else None
+                records.append({**record, **texts, "prediction": prediction, "answer_tokens": n, "mc_choice": mc})
+        pointed = attention and attention[0] is not None  # a model that points, asked to
+        shares = [share for batch_shares in attention for share in batch_shares] if pointed else None
+        labels = [episode_labels(s.frames) for s in asked]
+        matches = grounder.match([r["prediction"] for r in records], labels, shares)
+        for record, sample, translation, match, attended in zip(
+            records, asked, translations, matches, shares or [None] * len(records)
+        ):
+            label = match.label if match else None  # in the labels the model was asked in
+            grounded, action = grounder.ground(record["prediction"], match, sample.frames, attended)
+            record["generated"] = translation.restore(record["prediction"], label)
+            record["grounded"] = translation.restore(grounded, label)
+            record["prediction"] = record["grounded"] if grounder.params.enabled else record["generated"]
+            record["grounded_label"] = translation.label(label)
+            record["grounding_similarity"] = match.similarity if match else None
+            record["grounded_action"] = translation.action(action.action) if action else None
+            record["translated"] = bool(translation)
+        return mark(records)
 
 
 def grounding_report(records: list[dict]) -> dict:
@@ -191,23 +228,9 @@ def run(
     figure), the short ``summary`` that `dvc metrics show` prints, and DVC plot data."""
     start = time.perf_counter()
     cfg, runtime = params.evaluate, params.runtime
-    model, tokenizer, config = load_model(model_dir, runtime.attn_implementation, runtime.merge_lora)
-    autocast = inference_autocast(model, runtime.precision)
-    table = LabelTable.load(embeddings)
-    prompts = PromptBuilder(tokenizer, model.config.system_prompt)
-    layouts = Collator.answering_layouts(runtime.greedy_loop and runtime.draft_answers, choices=True)
-    collate = Collator(
-        table,
-        model.config,
-        runtime.max_graphs,
-        prompts,
-        layouts,
-        count_text_tokens=True,
-        draft_phrases=config.get("answer_phrases", ()),
-    )
-    grounder = Grounder.for_model(
-        Embedder(config["text_encoder"], config["text_encoder_dtype"]), params.grounding, config
-    )
+    evaluator = Evaluator.load(params, model_dir, embeddings)
+    model, config, grounder, translator = evaluator.model, evaluator.config, evaluator.grounder, evaluator.translator
+    table = evaluator.collate.table
     points = model.graph_path is not None and model.graph_path.points_at_nodes  # grounding's pointer applies
     reads_graphs = model.graph_path is not None or model.config.graph_text_in_prompt
     reported = cfg.splits[0]
@@ -234,19 +257,10 @@ def run(
         if params.retrieval.enabled or (split == reported and cfg.compare_retrieval):
             retrieved = [retrieve(s, table, params.retrieval, stats) for s in samples]
         answered = retrieved if params.retrieval.enabled else samples
-        records = predict(model, prompts, collate, answered, cfg, autocast, runtime.greedy_loop, grounder)
+        records = evaluator.predict(answered, cfg, runtime.greedy_loop)
         # without graphs the counterfactual is the model itself
         shuffled = (
-            predict(
-                model,
-                prompts,
-                collate,
-                shuffled_graphs(answered, cfg.shuffle_seed),
-                cfg,
-                autocast,
-                runtime.greedy_loop,
-                grounder,
-            )
+            evaluator.predict(shuffled_graphs(answered, cfg.shuffle_seed), cfg, runtime.greedy_loop)
             if reads_graphs
             else records
         )
@@ -269,18 +283,14 @@ def run(
                 "actions": params.grounding.actions and grounder.relations is not None,
                 **grounding_report(records),
             },
+            "translation": {
+                "objects": bool(translator.objects),
+                "actions": bool(translator.actions),
+                "translated": sum(r["translated"] for r in records) / max(1, n),
+            },
         }
         if split == reported and cfg.compare_retrieval and retrieved is not None:
-            other = predict(
-                model,
-                prompts,
-                collate,
-                samples if params.retrieval.enabled else retrieved,
-                cfg,
-                autocast,
-                runtime.greedy_loop,
-                grounder,
-            )
+            other = evaluator.predict(samples if params.retrieval.enabled else retrieved, cfg, runtime.greedy_loop)
             on, off = (records, other) if params.retrieval.enabled else (other, records)
             result[split]["retrieval"] = {
                 "enabled": params.retrieval.enabled,
@@ -364,6 +374,7 @@ def mlflow_metrics(result: dict) -> dict[str, float]:
         for key, value in block["grounding"].items():
             if not isinstance(value, bool):
                 out[f"{prefix}grounding_{key}"] = value
+        out[f"{prefix}translated"] = block["translation"]["translated"]
     return {k.replace(" ", "_"): float(v) for k, v in out.items()}
 
 

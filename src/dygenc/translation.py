@@ -1,0 +1,175 @@
+"""Episodes translated into the training vocabulary before the model answers, and its answers
+translated back: how a model trained on the sample's 37 objects and 17 verbs answers about a kettle,
+or a whiteboard that was *wiped*.
+
+A node label of an episode that no training episode has (``translation.objects``; the training
+labels are ``object_labels`` of the model's config), and an action no training episode has
+(``translation.actions``; ``action_labels``), is renamed in the episode's graphs, questions and
+choices to a training label the episode does not use: the most similar by the text encoder's
+cosine, each unseen label to a distinct one (most similar pairs first). The model then answers about
+an episode made of labels it was trained on, the edge it must find carrying a verb it knows (*wiped
+the whiteboard* becomes *washed the table*), and the answer's labels are renamed back: its object to
+the episode's own label, its verb to the unseen action in the inflection it was generated in, with
+the action's particle (*Washed the table.* → *Wiped the whiteboard.*). The translation is the
+episode's own, drawn from nothing but its labels: a robot's episode is translated the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from dygenc.data.embeddings import Embedder
+from dygenc.data.graphs import Frame, episode_labels, label_contexts, normalize_answer, verb_lemmas
+from dygenc.data.renaming import rename_sample, rename_text
+from dygenc.data.shards import QuestionSample
+from dygenc.grounding import with_verb
+from dygenc.params import TranslationParams
+
+
+def pair_greedily(similarity: np.ndarray) -> list[tuple[int, int]]:
+    """(row, column) pairs of a [rows, columns] similarity matrix, each row and column at most once,
+    the most similar pair first."""
+    pairs, rows, columns = [], set(), set()
+    for flat in np.argsort(-similarity, axis=None, kind="stable"):
+        row, column = divmod(int(flat), similarity.shape[1])
+        if row not in rows and column not in columns:
+            pairs.append((row, column))
+            rows.add(row)
+            columns.add(column)
+    return pairs
+
+
+@dataclass(frozen=True)
+class Translation:
+    """One episode's renaming into the training vocabulary: unseen node label -> training label
+    (``objects``), unseen action -> training action (``actions``)."""
+
+    objects: dict[str, str]
+    actions: dict[str, str]
+
+    def __bool__(self) -> bool:
+        return bool(self.objects or self.actions)
+
+    def apply(self, sample: QuestionSample) -> QuestionSample:
+        """The question in training labels: graphs, question, answer and choices."""
+        return rename_sample(sample, self.objects, self.actions, whole_labels=True) if self else sample
+
+    def label(self, label: str | None) -> str | None:
+        """The episode's own label of a training label the translation put in its place."""
+        back = {known: own for own, known in self.objects.items()}
+        return back.get(label, label) if label is not None else None
+
+    def action(self, label: str | None) -> str | None:
+        """The episode's own action of a training action the translation put in its place."""
+        back = {known: own for own, known in self.actions.items()}
+        return back.get(label, label) if label is not None else None
+
+    def restore(self, answer: str, label: str | None = None) -> str:
+        """An answer in training labels told in the episode's own: its objects renamed back, and a
+        first word that is a form of a translated action's verb replaced by the episode's action
+        (``label``, the training-side label the answer names, tells which final words are its
+        object)."""
+        if not self or not answer.strip():
+            return answer
+        answer = rename_text(answer, {known: own for own, known in self.objects.items()})
+        lemmas = set(verb_lemmas(answer.split()[0]))
+        action = next((own for own, known in self.actions.items() if known.split()[0] in lemmas), None)
+        if action is None:
+            return answer
+        own = self.label(label)
+        named = own is not None and f" {normalize_answer(answer)}".endswith(f" {normalize_answer(own)}")
+        return with_verb(answer, action, len(own.split()) if named else 0)
+
+
+NO_TRANSLATION = Translation({}, {})
+
+
+class Translator:
+    """Translates episodes into a model's training vocabulary (:class:`Translation`)."""
+
+    def __init__(
+        self,
+        embedder: Embedder,
+        params: TranslationParams,
+        objects: dict[str, Sequence[str]] | None,
+        actions: dict[str, Sequence[str]] | None,
+        relations: Iterable[str] | None,
+    ) -> None:
+        """``objects``, ``actions``: the model's training node labels and actions, each with what
+        it was seen with (:func:`~dygenc.data.graphs.label_contexts`; its config's
+        ``object_contexts``, ``action_contexts``), ``relations`` its training relations; a model
+        saved before they were recorded is not translated."""
+        self.embedder = embedder
+        self.params = params
+        self.relations = frozenset(relations or ())
+        self.objects = Vocabulary(objects if params.objects else None)
+        self.actions = Vocabulary(actions if params.actions and relations is not None else None)
+
+    @classmethod
+    def for_model(cls, embedder: Embedder, params: TranslationParams, config: dict) -> Translator:
+        return cls(
+            embedder,
+            params,
+            config.get("object_contexts"),
+            config.get("action_contexts"),
+            config.get("relation_labels"),
+        )
+
+    def __bool__(self) -> bool:
+        return bool(self.objects or self.actions)
+
+    def translation(self, frames: Sequence[Frame]) -> Translation:
+        """The translation of an episode's graph sequence."""
+        objects, actions = label_contexts(frames, self.relations)
+        labels = episode_labels(frames) if self.objects else []
+        return Translation(
+            self._pair({label: objects.get(label, set()) for label in labels}, self.objects),
+            self._pair(actions if self.actions else {}, self.actions),
+        )
+
+    def __call__(self, samples: Sequence[QuestionSample]) -> tuple[list[QuestionSample], list[Translation]]:
+        """The questions in training labels, with each one's translation (of its own frames)."""
+        translations = [self.translation(s.frames) if self else NO_TRANSLATION for s in samples]
+        return [t.apply(s) for t, s in zip(translations, samples)], translations
+
+    def _pair(self, seen: dict[str, set[str]], known: Vocabulary) -> dict[str, str]:
+        """Each label of ``seen`` (label -> what the episode shows it with) that ``known`` lacks to a
+        distinct known label the episode does not use: the best pairs first by cosine +
+        ``translation.context_weight`` x :meth:`Vocabulary.fit`."""
+        unseen = [label for label in seen if label not in known.contexts]
+        free = [label for label in known.contexts if label not in seen]
+        if not unseen or not free:
+            return {}
+        vectors = self.embedder.embed([*unseen, *free])
+        vectors = vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), 1e-12)
+        score = vectors[: len(unseen)] @ vectors[len(unseen) :].T  # [unseen, free]
+        if self.params.context_weight:
+            score = score + self.params.context_weight * np.array(
+                [[known.fit(seen[u], k) for k in free] for u in unseen]
+            )
+        return {unseen[i]: free[j] for i, j in pair_greedily(score)}
+
+
+class Vocabulary:
+    """Training labels of one kind (node labels or actions), each with what it was seen with."""
+
+    def __init__(self, contexts: dict[str, Sequence[str]] | None) -> None:
+        self.contexts = {label: frozenset(items) for label, items in (contexts or {}).items()}
+        seen_with = Counter(item for items in self.contexts.values() for item in items)
+        # an item every label is seen with (*near*) tells nothing; one few are, much
+        self.weight = lambda item: math.log((len(self.contexts) + 1) / (seen_with[item] + 1))
+
+    def __bool__(self) -> bool:
+        return bool(self.contexts)
+
+    def fit(self, context: Iterable[str], label: str) -> float:
+        """How much of an unseen label's ``context`` the known ``label`` was seen with in training,
+        each item weighted by how few labels were (1: all of it, 0: none or no context)."""
+        weights = {item: self.weight(item) for item in context}
+        total = sum(weights.values())
+        return sum(w for item, w in weights.items() if item in self.contexts[label]) / total if total else 0.0

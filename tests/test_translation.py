@@ -1,0 +1,121 @@
+import numpy as np
+import pytest
+
+from dygenc.data.embeddings import Embedder
+from dygenc.data.graphs import Frame, Graph, Question, label_contexts
+from dygenc.data.shards import QuestionSample
+from dygenc.params import TranslationParams
+from dygenc.translation import Translation, Translator, Vocabulary, pair_greedily
+
+RELATIONS = ["holding", "near", "drinking_from", "touching"]
+# what a model's config records of its training labels (``object_contexts``, ``action_contexts``)
+OBJECTS = {
+    "cup": ["drink", "drinking_from", "holding", "near", "take"],
+    "table": ["near", "touching", "wash"],
+    "book": ["holding", "near", "take"],
+    "door": ["near", "open"],
+}
+ACTIONS = {
+    "drink": ["cup", "drinking_from", "holding"],
+    "take": ["book", "cup", "holding"],
+    "wash": ["table", "touching"],
+    "open": ["door", "near"],
+}
+
+
+@pytest.fixture(scope="module")
+def embedder(tmp_path_factory):
+    return Embedder("sentence-transformers/all-MiniLM-L6-v2", "float64", tmp_path_factory.mktemp("cache"))
+
+
+def translator(embedder, objects=True, actions=True, weight=1.0, config=None):
+    params = TranslationParams(objects=objects, actions=actions, context_weight=weight)
+    vocabulary = {"object_contexts": OBJECTS, "action_contexts": ACTIONS, "relation_labels": RELATIONS}
+    return Translator.for_model(embedder, params, vocabulary if config is None else config)
+
+
+def wiping() -> QuestionSample:
+    """A person wipes a whiteboard, then sips from a mug beside a book: two unseen objects, two
+    unseen actions, one known object."""
+    nodes = ("person", "whiteboard", "mug", "book")
+    frames = [
+        Frame("0", 0.0, Graph(nodes, ((0, 1, "touching, wipe"), (0, 3, "near")))),
+        Frame("1", 1.0, Graph(nodes, ((0, 2, "holding, drinking_from, sip"), (0, 3, "near")))),
+    ]
+    q = Question(
+        "q0",
+        "What did the person do after they wiped the whiteboard?",
+        "Sipped from the mug.",
+        choices=["Sipped from the mug.", "Wiped the book."],
+    )
+    return QuestionSample("e0", q, frames, [0.0, 1.0], [np.zeros((4, 2), dtype=np.float32)] * 2)
+
+
+def test_label_contexts_say_what_each_label_is_seen_with_on_the_persons_edges():
+    objects, actions = label_contexts(wiping().frames, RELATIONS)
+    assert objects == {
+        "whiteboard": {"touching", "wipe"},
+        "book": {"near"},
+        "mug": {"holding", "drinking_from", "sip"},
+    }
+    assert actions == {"wipe": {"whiteboard", "touching"}, "sip": {"mug", "holding", "drinking_from"}}
+
+
+def test_greedy_pairs_take_the_most_similar_pair_first_and_each_side_once():
+    similarity = np.array([[0.9, 0.8], [0.95, 0.1], [0.2, 0.3]])
+    assert pair_greedily(similarity) == [(1, 0), (0, 1)]
+
+
+def test_what_every_label_is_seen_with_weighs_nothing_and_a_rare_item_much():
+    vocabulary = Vocabulary(OBJECTS)
+    assert vocabulary.weight("near") < vocabulary.weight("drinking_from")
+    assert vocabulary.fit({"drinking_from", "holding"}, "cup") == 1.0
+    assert vocabulary.fit({"drinking_from", "holding"}, "book") < 0.5
+    assert vocabulary.fit(set(), "cup") == 0.0
+
+
+def test_unseen_labels_take_distinct_free_training_labels_and_known_ones_stay(embedder):
+    translation = translator(embedder).translation(wiping().frames)
+    # the mug is drunk from and held, as only the cup was in training; the whiteboard is touched
+    # and wiped, as the table was washed; the book is known (and so no unseen label becomes it)
+    assert translation.objects == {"mug": "cup", "whiteboard": "table"}
+    assert translation.actions == {"sip": "drink", "wipe": "wash"}
+
+
+def test_what_a_label_is_seen_with_decides_where_the_words_alone_would_not(embedder):
+    nodes = ("person", "cup")
+    frames = [Frame("0", 0.0, Graph(nodes, ((0, 1, "holding, drinking_from, kick"),)))]
+    assert translator(embedder).translation(frames).actions == {"kick": "drink"}
+
+
+def test_a_translated_question_is_asked_in_training_labels_whole(embedder):
+    sample = wiping()
+    (asked,), (translation,) = translator(embedder)([sample])
+    assert [f.graph.nodes for f in asked.frames] == [("person", "table", "cup", "book")] * 2
+    assert asked.frames[0].graph.edges == ((0, 1, "touching, wash"), (0, 3, "near"))
+    assert asked.frames[1].graph.edges == ((0, 2, "holding, drinking_from, drink"), (0, 3, "near"))
+    assert asked.question.question == "What did the person do after they washed the table?"
+    assert asked.question.choices == ["Drank from the cup.", "Washed the book."]
+    assert sample.question.question.endswith("wiped the whiteboard?")  # the episode's own is untouched
+    assert translation.label("cup") == "mug" and translation.label("book") == "book"
+    assert translation.action("wash") == "wipe" and translation.action("take") == "take"
+
+
+def test_an_answer_in_training_labels_is_told_in_the_episodes_own():
+    translation = Translation({"mug": "cup", "whiteboard": "table"}, {"sip": "drink", "switch on": "turn"})
+    assert translation.restore("Drank the cup.", "cup") == "Sipped the mug."
+    assert translation.restore("drank from cup", "cup") == "sipped mug"  # the generated particle goes
+    assert translation.restore("Turned on the table.", "table") == "Switched on the whiteboard."
+    assert translation.restore("The cup.", "cup") == "The mug."
+    assert translation.restore("Took the book.", "book") == "Took the book."  # a known verb and object stay
+    assert translation.restore("drank", None) == "sipped"
+
+
+def test_switches_off_and_a_model_without_its_training_labels_leave_the_episode_as_it_is(embedder):
+    sample = wiping()
+    for off in (translator(embedder, objects=False, actions=False), translator(embedder, config={})):
+        assert not off
+        (asked,), (translation,) = off([sample])
+        assert asked is sample and not translation
+    objects_only = translator(embedder, actions=False).translation(sample.frames)
+    assert objects_only.objects and not objects_only.actions
