@@ -139,7 +139,7 @@ def test_grid_table_prints_and_writes_the_paper_shaped_markdown(store, tmp_path,
 def test_open_vocabulary_table_shows_each_split_and_the_llm_tokens(store, capsys):
     assert main(["--params", str(store["params"]), "grid", "table", "open_vocabulary"]) == 0
     assert capsys.readouterr().out.splitlines() == [
-        "**Grid open_vocabulary (9 variants)**",
+        "**Grid open_vocabulary (11 variants)**",
         "",
         "| Setup | In-vocab test | Novel objects | Novel verbs | LLM tokens | Compr. |",
         "|---|---|---|---|---|---|",
@@ -192,6 +192,8 @@ def test_grids_hold_the_papers_variants():
             "pointer + the action's verb",
             "verb renaming + pointer + action",
             "stage-1 renaming + pointer",
+            "translation",
+            "translation + pointer + action",
             "all",
         ],
     }

@@ -32,6 +32,7 @@ _RENAMING = {"embed.rename_words": 5000, "train.rename_labels": 0.5}
 # The paper's architecture and recipe (profiles/paper.yaml: no stage 1, question-agnostic queries,
 # mean pooling, an MLP projector, one learning rate of 2e-5, a warm-up epoch, 5 epochs).
 _PAPER = overlay_settings(PROFILES / "paper.yaml")
+_UNTRANSLATED = {"translation.objects": False, "translation.actions": False}
 
 GRIDS: dict[str, dict[str, dict]] = {
     # paper Table I: temporal encoding at k = 1
@@ -76,27 +77,48 @@ GRIDS: dict[str, dict[str, dict]] = {
     # whole recipes: the paper's, for comparison
     "profiles": {"paper": dict(_PAPER)},
     # objects and verbs never seen in training (the sample's test_novel_* splits): each mechanism alone, then all
-    # (each names grounding: the demo's params.yaml grounds answers, the paper does not)
+    # (each names grounding and translation: the demo's params.yaml does both, the paper neither)
     "open_vocabulary": {
-        "paper": {"grounding.enabled": False},
-        "renaming": {**_RENAMING, "grounding.enabled": False},
-        "subgraph text": {"model.subgraph_text.enabled": True, "grounding.enabled": False},
-        "grounding by text": {"grounding.enabled": True, "grounding.pointer_weight": 0.0, "grounding.actions": False},
-        "grounding with the pointer": {"grounding.enabled": True, "grounding.actions": False},
-        "pointer + the action's verb": {"grounding.enabled": True, "grounding.actions": True},
+        "paper": {"grounding.enabled": False, **_UNTRANSLATED},
+        "renaming": {**_RENAMING, "grounding.enabled": False, **_UNTRANSLATED},
+        "subgraph text": {"model.subgraph_text.enabled": True, "grounding.enabled": False, **_UNTRANSLATED},
+        "grounding by text": {
+            "grounding.enabled": True,
+            "grounding.pointer_weight": 0.0,
+            "grounding.actions": False,
+            **_UNTRANSLATED,
+        },
+        "grounding with the pointer": {"grounding.enabled": True, "grounding.actions": False, **_UNTRANSLATED},
+        "pointer + the action's verb": {"grounding.enabled": True, "grounding.actions": True, **_UNTRANSLATED},
         "verb renaming + pointer + action": {
             "embed.rename_words": 5000,
             "train.rename_verbs": 0.5,
             "grounding.enabled": True,
             "grounding.actions": True,
+            **_UNTRANSLATED,
         },
         "stage-1 renaming + pointer": {
             "embed.rename_words": 5000,
             "align.rename_labels": 0.5,
             "grounding.enabled": True,
             "grounding.actions": False,
+            **_UNTRANSLATED,
         },
-        "all": {**_RENAMING, "train.rename_verbs": 0.5, "model.subgraph_text.enabled": True, "grounding.enabled": True},
+        "translation": {"grounding.enabled": False, "translation.objects": True, "translation.actions": True},
+        "translation + pointer + action": {
+            "grounding.enabled": True,
+            "grounding.actions": True,
+            "translation.objects": True,
+            "translation.actions": True,
+        },
+        "all": {
+            **_RENAMING,
+            "train.rename_verbs": 0.5,
+            "model.subgraph_text.enabled": True,
+            "grounding.enabled": True,
+            "translation.objects": True,
+            "translation.actions": True,
+        },
     },
 }
 NOVEL_SPLITS = ("test_novel_objects", "test_novel_verbs")

@@ -3,7 +3,7 @@
 # No stage 1, question-agnostic Q-Former queries without frame offsets, mean pooling, an MLP
 # projector, the encoder of the authors' code (3 layers of 384), one learning rate of 2e-5, one
 # warm-up epoch and 5 epochs with early stopping after 2 epochs without improvement, whole epochs,
-# answers as generated (no grounding).
+# answers as generated (no grounding) about the episode as it is (no translation).
 model:
   graph_dim: 384
   projector: mlp
@@ -26,3 +26,6 @@ train:
   limit_train_batches: 1.0
 grounding:
   enabled: false
+translation:
+  objects: false
+  actions: false

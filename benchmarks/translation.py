@@ -1,0 +1,82 @@
+"""Translation into the training vocabulary beside grounding, on one trained model: open-ended
+and multiple-choice accuracy on the open-vocabulary splits (and the in-vocabulary test split, where
+nothing is translated) for each setting of ``translation`` and ``grounding``, answered as
+``evaluate`` answers (:class:`~dygenc.stages.evaluate.Evaluator`), without the shuffled
+counterfactual. Rows:
+
+- ``as generated``: neither (the paper);
+- ``pointer + action``: grounding as the demo grounds (``grounding.actions``, the pointer), no
+  translation;
+- ``translation``: both translations, answers as generated;
+- ``objects`` / ``actions`` ``+ pointer + action``: one translation, with grounding;
+- ``translation + pointer + action``: both, with grounding (the demo's params.yaml);
+- ``translation by cosine + pointer + action``: both, the training label chosen by the text
+  encoder's cosine alone (``translation.context_weight`` 0).
+
+Prints a table and writes it as JSON to ``--out``. Run from the repository root after ``make demo``:
+
+    .venv/bin/python benchmarks/translation.py [--model artifacts/model] [--out benchmarks/results/translation.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+
+from dygenc.data.shards import QuestionStream
+from dygenc.evaluation.metrics import metric_means
+from dygenc.grounding import Grounder
+from dygenc.io import write_json
+from dygenc.params import load_params
+from dygenc.stages.evaluate import Evaluator
+from dygenc.translation import Translator
+
+SPLITS = ("test", "test_novel_objects", "test_novel_verbs", "val_novel_objects", "val_novel_verbs")
+BOTH = {"objects": True, "actions": True}
+ROWS = {
+    "as generated": ({"enabled": False}, {"objects": False, "actions": False}),
+    "pointer + action": ({}, {"objects": False, "actions": False}),
+    "translation": ({"enabled": False}, BOTH),
+    "objects + pointer + action": ({}, {"objects": True, "actions": False}),
+    "actions + pointer + action": ({}, {"objects": False, "actions": True}),
+    "translation + pointer + action": ({}, BOTH),
+    "translation by cosine + pointer + action": ({}, {**BOTH, "context_weight": 0.0}),
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="artifacts/model")
+    parser.add_argument("--params", default="params.yaml")
+    parser.add_argument("--shards", default="artifacts/shards")
+    parser.add_argument("--embeddings", default="artifacts/embeddings")
+    parser.add_argument("--out", default="benchmarks/results/translation.json")
+    args = parser.parse_args()
+    params = load_params(args.params)
+    evaluator = Evaluator.load(params, args.model, args.embeddings)
+    embedder = evaluator.grounder.embedder
+    samples = {s: list(QuestionStream(f"{args.shards}/{s}")) for s in SPLITS}
+    result: dict[str, dict] = {}
+    for name, (grounding, translation) in ROWS.items():
+        grounder = Grounder.for_model(embedder, replace(params.grounding, **grounding), evaluator.config)
+        translator = Translator.for_model(embedder, replace(params.translation, **translation), evaluator.config)
+        variant = replace(evaluator, grounder=grounder, translator=translator)
+        result[name] = {}
+        for split, questions in samples.items():
+            records = variant.predict(questions, params.evaluate, params.runtime.greedy_loop)
+            means = metric_means(records)
+            result[name][split] = {
+                "accuracy": means["accuracy"],
+                "multiple_choice_accuracy": means["multiple_choice_accuracy"],
+                "translated": sum(r["translated"] for r in records) / len(records),
+            }
+        print(f"{name:<42}" + "".join(f"{result[name][s]['accuracy']:>20.3f}" for s in SPLITS), flush=True)
+    print(f"{'(multiple choice)':<42}" + "".join(f"{s:>20}" for s in SPLITS))
+    for name, by_split in result.items():
+        print(f"{name:<42}" + "".join(f"{by_split[s]['multiple_choice_accuracy']:>20.3f}" for s in SPLITS))
+    write_json(args.out, {"model": args.model, "splits": list(SPLITS), "rows": result})
+    print(f"written to {args.out}")
+
+
+if __name__ == "__main__":
+    main()
