@@ -236,12 +236,10 @@ def save_untrained_model(out, params, prepared):
     """Builds the model ``params`` describe (freshly initialized) and saves it as the train stage does."""
     import torch
 
-    from dygenc.data.graphs import relation_labels
-    from dygenc.data.shards import QuestionStream
+    from dygenc.data.shards import training_vocabulary
     from dygenc.model.checkpoint import build_model, save_model
 
     table, feature_dim = tiny_data(prepared)
-    training = QuestionStream(f"{prepared['shards']}/train")
     torch.manual_seed(0)
     model, _ = build_model(params.model, feature_dim=feature_dim, question_dim=table.dim, attn_implementation="auto")
     save_model(
@@ -253,7 +251,7 @@ def save_untrained_model(out, params, prepared):
             "text_encoder": "sentence-transformers/all-MiniLM-L6-v2",
             "text_encoder_dtype": "float64",
             "lap_pe_k": 4,
-            "relation_labels": relation_labels((s.question.answer, s.frames) for s in training),
+            **training_vocabulary(prepared["shards"]),
         },
     )
     return out

@@ -209,11 +209,8 @@ def test_pyfunc_round_trip_answers_with_unseen_labels(saved_model, store, tmp_pa
         assert o["explanation"]["attended_frames"]
 
 
-def test_explain_names_the_node_and_the_attended_frames(saved_model):
-    from dygenc.inference import Answerer, AnswerSettings
-
-    model_dir, params = saved_model
-    answerer = Answerer(model_dir, AnswerSettings.from_params(params))
+def fetching() -> dict:
+    """The espresso machine's episode, then the person fetches the kettle off the stove."""
     ep = episode()
     ep["frames"].append(
         {
@@ -222,6 +219,19 @@ def test_explain_names_the_node_and_the_attended_frames(saved_model):
             "edges": [{"source": "k", "target": "s", "label": "on"}, {"source": "p", "target": "k", "label": "fetch"}],
         }
     )
+    return ep
+
+
+def test_explain_names_the_node_and_the_attended_frames(saved_model):
+    from dataclasses import replace
+
+    from dygenc.inference import Answerer, AnswerSettings
+    from dygenc.params import TranslationParams
+
+    model_dir, params = saved_model
+    untranslated = TranslationParams(objects=False, actions=False, context_weight=0.0)
+    answerer = Answerer(model_dir, replace(AnswerSettings.from_params(params), translation=untranslated))
+    ep = fetching()
     (plain,) = answerer.answer(ep)
     (out,) = answerer.answer(ep, explain=True)
     assert out["answer"] == plain["answer"] and "explanation" not in plain
@@ -244,18 +254,42 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
     from dataclasses import replace
 
     from dygenc.inference import Answerer, AnswerSettings
-    from dygenc.params import GroundingParams
+    from dygenc.params import GroundingParams, TranslationParams
 
     model_dir, params = saved_model
     settings = replace(
         AnswerSettings.from_params(params),
         grounding=GroundingParams(enabled=True, min_similarity=-1.0, pointer_weight=0.0, actions=True),
+        translation=TranslationParams(objects=False, actions=False, context_weight=0.0),
     )
     answerer = Answerer(model_dir, settings)
     answerer.prompts.decode = lambda ids: ["picked up the teapot", "turned on the coffee maker"][: len(ids)]
     out = answerer.answer(episode(), ["What was held?", "Which machine was switched on?"])
     assert [o["generated"] for o in out] == ["picked up the teapot", "turned on the coffee maker"]
     assert [o["answer"] for o in out] == ["picked up the kettle", "turned on the espresso machine"]
+
+
+def test_an_episode_of_unseen_labels_is_asked_in_training_labels_and_answered_in_its_own(saved_model):
+    from dygenc.data.graphs import inflect_like
+    from dygenc.inference import Answerer, AnswerSettings
+
+    model_dir, params = saved_model
+    answerer = Answerer(model_dir, AnswerSettings.from_params(params))  # the demo's: both translated
+    config = answerer.config
+    (first,) = answerer.answer(fetching(), ["What did the person do with the kettle?"], explain=True)
+    translated = first["explanation"]["translated"]
+    # every label the training split lacks takes a distinct training label the episode does not use
+    assert set(translated["objects"]) == {"espresso machine", "kettle", "stove"}
+    assert set(translated["objects"].values()) <= set(config["object_contexts"])
+    assert len(set(translated["objects"].values())) == 3
+    assert list(translated["actions"]) == ["fetch"] and translated["actions"]["fetch"] in config["action_contexts"]
+    # what a trained model would say about the episode it was asked: in the training labels
+    kettle, fetch = translated["objects"]["kettle"], translated["actions"]["fetch"]
+    answerer.prompts.decode = lambda ids: [f"{inflect_like(fetch, 'took')} the {kettle}"] * len(ids)
+    (out,) = answerer.answer(fetching(), ["What did the person do with the kettle?"], explain=True)
+    assert out["answer"] == "fetched the kettle" and out["question"] == "What did the person do with the kettle?"
+    assert out["explanation"]["node"]["label"] == "kettle" and out["explanation"]["node"]["exact"]
+    assert out["explanation"]["node"]["frames"] == ["1", "2"]  # the episode's own frames that hold the kettle
 
 
 def test_an_episode_may_carry_reference_answers_and_choices_that_name_no_label(saved_model):

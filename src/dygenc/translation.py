@@ -1,17 +1,22 @@
 """Episodes translated into the training vocabulary before the model answers, and its answers
-translated back: how a model trained on the sample's 37 objects and 17 verbs answers about a kettle,
-or a whiteboard that was *wiped*.
+translated back: how a model trained on the sample's 36 objects and 17 actions answers about a
+kettle, or a whiteboard that was *wiped*.
 
-A node label of an episode that no training episode has (``translation.objects``; the training
-labels are ``object_labels`` of the model's config), and an action no training episode has
-(``translation.actions``; ``action_labels``), is renamed in the episode's graphs, questions and
-choices to a training label the episode does not use: the most similar by the text encoder's
-cosine, each unseen label to a distinct one (most similar pairs first). The model then answers about
-an episode made of labels it was trained on, the edge it must find carrying a verb it knows (*wiped
-the whiteboard* becomes *washed the table*), and the answer's labels are renamed back: its object to
-the episode's own label, its verb to the unseen action in the inflection it was generated in, with
-the action's particle (*Washed the table.* → *Wiped the whiteboard.*). The translation is the
-episode's own, drawn from nothing but its labels: a robot's episode is translated the same way.
+A node label of an episode that no training episode has (``translation.objects``), and an action
+no training episode has (``translation.actions``), is renamed in the episode's graphs, questions
+and choices to a training label of its kind that the episode does not use, each unseen label to a
+distinct one, the best pairs first. A pair's score is the text encoder's cosine of the two labels
+plus ``translation.context_weight`` times how much of what the unseen label is seen with on the
+person's edges (a node: the relations and actions that reach it; an action: the nodes it acts on
+and the relations beside it) the training label was seen with in training: a *mug* that is held and
+drunk from becomes the cup, a *sip* beside *drinking_from* becomes *drink*, whatever their words
+resemble. The train stage records those training contexts in the model's config
+(``object_contexts``, ``action_contexts``; :func:`~dygenc.data.graphs.label_contexts`). The model
+then answers about an episode made of labels it was trained on, the edge it must find carrying a
+verb it knows, and the answer's labels are renamed back: its object to the episode's own label,
+its verb to the unseen action in the inflection it was generated in, with the action's particle
+(*Washed the table.* → *Wiped the whiteboard.*). The translation is drawn from the episode's own
+graphs alone, never its questions or answers: a robot's episode is translated the same way.
 """
 
 from __future__ import annotations
