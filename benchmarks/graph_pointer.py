@@ -21,6 +21,11 @@ the episode, embedded by the same text encoder. Rows, open-ended accuracy by the
   training answer phrase (``answer_phrases`` of the model) followed by each label; its verbs are the
   training verbs, so it cannot name an unseen one.
 
+The answers "as generated" are those of ``--predictions``: where ``evaluate`` translated the
+episodes (``translation``), they are the translated answers told in the episode's own labels, so
+the rows then measure grounding on top of translation; ``dygenc evaluate ... -S
+translation.objects=false -S translation.actions=false`` writes untranslated ones to pass instead.
+
 Prints each row per split (and per STAR template where a row differs), writes them as JSON to
 ``--out``. Run from the repository root after ``make demo``:
 

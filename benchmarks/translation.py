@@ -1,8 +1,8 @@
 """Translation into the training vocabulary beside grounding, on one trained model: open-ended
-and multiple-choice accuracy on the open-vocabulary splits (and the in-vocabulary test split, where
-nothing is translated) for each setting of ``translation`` and ``grounding``, answered as
-``evaluate`` answers (:class:`~dygenc.stages.evaluate.Evaluator`), without the shuffled
-counterfactual. Rows:
+and multiple-choice accuracy on the open-vocabulary splits for each setting of ``translation`` and
+``grounding``, answered as ``evaluate`` answers (:class:`~dygenc.stages.evaluate.Evaluator`),
+without the shuffled counterfactual. (The in-vocabulary splits have nothing to translate:
+``metrics/eval.json`` reports them, as generated and as grounded.) Rows:
 
 - ``as generated``: neither (the paper);
 - ``pointer + action``: grounding as the demo grounds (``grounding.actions``, the pointer), no
@@ -31,7 +31,7 @@ from dygenc.params import load_params
 from dygenc.stages.evaluate import Evaluator
 from dygenc.translation import Translator
 
-SPLITS = ("test", "test_novel_objects", "test_novel_verbs", "val_novel_objects", "val_novel_verbs")
+SPLITS = ("test_novel_objects", "test_novel_verbs", "val_novel_objects", "val_novel_verbs")
 BOTH = {"objects": True, "actions": True}
 ROWS = {
     "as generated": ({"enabled": False}, {"objects": False, "actions": False}),
