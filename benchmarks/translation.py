@@ -13,7 +13,9 @@ without the shuffled counterfactual. (The in-vocabulary splits have nothing to t
 - ``translation by cosine + pointer + action``: both, the training label chosen by the text
   encoder's cosine alone (``translation.context_weight`` 0).
 
-Prints a table and writes it as JSON to ``--out``. Run from the repository root after ``make demo``:
+Also times the translation itself (the demo's settings, every question of a split one by one, after
+the rows have warmed the embedding cache): what it adds to answering a question. Prints a table and
+writes it as JSON to ``--out``. Run from the repository root after ``make demo``:
 
     .venv/bin/python benchmarks/translation.py [--model artifacts/model] [--out benchmarks/results/translation.json]
 """
@@ -21,6 +23,7 @@ Prints a table and writes it as JSON to ``--out``. Run from the repository root 
 from __future__ import annotations
 
 import argparse
+import time
 from dataclasses import replace
 
 from dygenc.data.shards import QuestionStream
@@ -74,7 +77,18 @@ def main() -> None:
     print(f"{'(multiple choice)':<42}" + "".join(f"{s:>20}" for s in SPLITS))
     for name, by_split in result.items():
         print(f"{name:<42}" + "".join(f"{by_split[s]['multiple_choice_accuracy']:>20.3f}" for s in SPLITS))
-    write_json(args.out, {"model": args.model, "splits": list(SPLITS), "rows": result})
+    translator = Translator.for_model(embedder, params.translation, evaluator.config)
+    milliseconds = {}
+    for split, questions in samples.items():
+        start = time.perf_counter()
+        for question in questions:
+            translator([question])
+        milliseconds[split] = 1000 * (time.perf_counter() - start) / len(questions)
+    print("translation, ms a question: " + ", ".join(f"{s} {ms:.2f}" for s, ms in milliseconds.items()))
+    write_json(
+        args.out,
+        {"model": args.model, "splits": list(SPLITS), "rows": result, "translation_ms_per_question": milliseconds},
+    )
     print(f"written to {args.out}")
 
 
