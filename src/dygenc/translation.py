@@ -165,9 +165,11 @@ class Vocabulary:
 
     def __init__(self, contexts: dict[str, Sequence[str]] | None) -> None:
         self.contexts = {label: frozenset(items) for label, items in (contexts or {}).items()}
-        seen_with = Counter(item for items in self.contexts.values() for item in items)
-        # an item every label is seen with (*near*) tells nothing; one few are, much
-        self.weight = lambda item: math.log((len(self.contexts) + 1) / (seen_with[item] + 1))
+        self.seen_with = Counter(item for items in self.contexts.values() for item in items)
+
+    def weight(self, item: str) -> float:
+        """An item every label is seen with (*near*) tells nothing (0); one few are, much."""
+        return math.log((len(self.contexts) + 1) / (self.seen_with[item] + 1))
 
     def __bool__(self) -> bool:
         return bool(self.contexts)

@@ -26,7 +26,6 @@ import torch
 
 from dygenc.data.embeddings import laplacian_pe
 from dygenc.data.graphs import (
-    PERSON,
     Episode,
     Question,
     answer_phrases,
@@ -333,16 +332,16 @@ def training_vocabulary(shards: str | Path) -> dict:
     relations = relation_labels((s.question.answer, s.frames) for s in answered())
     objects: dict[str, set[str]] = {}
     actions: dict[str, set[str]] = {}
-    for sample in QuestionStream(train):
-        for label in episode_labels(sample.frames):
-            objects.setdefault(label, set())
-        for known, seen in zip((objects, actions), label_contexts(sample.frames, relations)):
+    # episode by episode: an episode's frames are the union of its questions' frames, read once
+    for episode, _ in iter_episodes(train):
+        objects.update((label, objects.get(label, set())) for label in episode_labels(episode.frames))
+        for known, seen in zip((objects, actions), label_contexts(episode.frames, relations)):
             for label, context in seen.items():
                 known.setdefault(label, set()).update(context)
     return {
         "answer_phrases": answer_phrases((s.question.answer, episode_labels(s.frames)) for s in answered()),
         "label_free_answers": label_free_answers((s.question.answer, episode_labels(s.frames)) for s in answered()),
         "relation_labels": relations,
-        "object_contexts": {label: sorted(objects[label]) for label in sorted(objects) if label != PERSON},
-        "action_contexts": {label: sorted(actions[label]) for label in sorted(actions)},
+        "object_contexts": {label: sorted(context) for label, context in sorted(objects.items())},
+        "action_contexts": {label: sorted(context) for label, context in sorted(actions.items())},
     }
