@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -136,15 +136,15 @@ class Answerer:
         attention = attention or [None] * len(samples)
         out, nodes, actions = [], [], []
         for own, s, t, answer, match, attended in zip(samples, asked, translations, generated, matches, attention):
-            label = match.label if match else None  # in the labels the model was asked in
-            record = {"episode_id": episode_id, "question": own.question.question, "answer": t.restore(answer, label)}
-            action = None
+            told, grounded, named, action = t.grounded(self.grounder, answer, match, s.frames, attended)
+            record = {"episode_id": episode_id, "question": own.question.question, "answer": told}
             if self.settings.grounding.enabled:
-                grounded, action = self.grounder.ground(answer, match, s.frames, attended)
-                record["answer"], record["generated"] = t.restore(grounded, label), record["answer"]
+                record["answer"], record["generated"] = grounded, told
+            else:
+                action = None
             out.append(record)
-            nodes.append(replace(match, label=t.label(label)).located(own.frames) if match else None)
-            actions.append(replace(action, action=t.action(action.action)).located(own.frames) if action else None)
+            nodes.append(named.located(own.frames) if named else None)
+            actions.append(action.located(own.frames) if action else None)
         if explain:
             attended = self.attended_frames(batch, asked)
             for record, t, node, action, frames in zip(out, translations, nodes, actions, attended):

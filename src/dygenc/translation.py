@@ -21,6 +21,7 @@ graphs alone, never its questions or answers: a robot's episode is translated th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
 from collections.abc import Iterable, Sequence
@@ -32,7 +33,7 @@ from dygenc.data.embeddings import Embedder
 from dygenc.data.graphs import Frame, episode_labels, label_contexts, normalize_answer, verb_lemmas
 from dygenc.data.renaming import rename_sample, rename_text
 from dygenc.data.shards import QuestionSample
-from dygenc.grounding import with_verb
+from dygenc.grounding import ActionMatch, Grounder, LabelAttention, Match, with_verb
 from dygenc.params import TranslationParams
 
 
@@ -89,6 +90,23 @@ class Translation:
         own = self.label(label)
         named = own is not None and f" {normalize_answer(answer)}".endswith(f" {normalize_answer(own)}")
         return with_verb(answer, action, len(own.split()) if named else 0)
+
+    def grounded(
+        self,
+        grounder: Grounder,
+        answer: str,
+        match: Match | None,
+        frames: Sequence[Frame],
+        attention: LabelAttention | None = None,
+    ) -> tuple[str, str, Match | None, ActionMatch | None]:
+        """An answer to the translated question (``answer``, its ``match`` and the ``frames`` in
+        training labels) grounded (:meth:`Grounder.ground`) and told in the episode's own labels:
+        (as generated, as grounded, the label it names, the action its verb was given)."""
+        label = match.label if match else None
+        grounded, action = grounder.ground(answer, match, frames, attention)
+        named = dataclasses.replace(match, label=self.label(label)) if match else None
+        acted = dataclasses.replace(action, action=self.action(action.action)) if action else None
+        return self.restore(answer, label), self.restore(grounded, label), named, acted
 
 
 NO_TRANSLATION = Translation({}, {})

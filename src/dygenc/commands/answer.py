@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--explain",
         action="store_true",
         help="with each answer, the episode node it names (label, frames, node ids), the action edge its verb "
-        "was grounded in and the frames attended most",
+        "was grounded in, the frames attended most and the episode's labels asked about in training labels",
     )
     parser.add_argument("--format", choices=("text", "jsonl"), default="text")
 

@@ -150,14 +150,12 @@ class Evaluator:
         for record, sample, translation, match, attended in zip(
             records, asked, translations, matches, shares or [None] * len(records)
         ):
-            label = match.label if match else None  # in the labels the model was asked in
-            grounded, action = grounder.ground(record["prediction"], match, sample.frames, attended)
-            record["generated"] = translation.restore(record["prediction"], label)
-            record["grounded"] = translation.restore(grounded, label)
+            told = translation.grounded(grounder, record["prediction"], match, sample.frames, attended)
+            record["generated"], record["grounded"], named, action = told
             record["prediction"] = record["grounded"] if grounder.params.enabled else record["generated"]
-            record["grounded_label"] = translation.label(label)
-            record["grounding_similarity"] = match.similarity if match else None
-            record["grounded_action"] = translation.action(action.action) if action else None
+            record["grounded_label"] = named.label if named else None
+            record["grounding_similarity"] = named.similarity if named else None
+            record["grounded_action"] = action.action if action else None
             record["translated"] = bool(translation)
         return mark(records)
 
