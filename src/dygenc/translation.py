@@ -104,9 +104,10 @@ class Translation:
         (as generated, as grounded, the label it names, the action its verb was given)."""
         label = match.label if match else None
         grounded, action = grounder.ground(answer, match, frames, attention)
+        grounded = self.restore(grounded, label)
         named = dataclasses.replace(match, label=self.label(label)) if match else None
-        acted = dataclasses.replace(action, action=self.action(action.action)) if action else None
-        return self.restore(answer, label), self.restore(grounded, label), named, acted
+        acted = dataclasses.replace(action, action=self.action(action.action), answer=grounded) if action else None
+        return self.restore(answer, label), grounded, named, acted
 
 
 NO_TRANSLATION = Translation({}, {})
