@@ -7,18 +7,18 @@ stages:
     deps:
       - data
       - src/dygenc/cli.py
-      - src/dygenc/errors.py
-      - src/dygenc/io.py
-      - src/dygenc/params.py
-      - src/dygenc/model/config.py
-      - src/dygenc/stages/prepare.py
-      - src/dygenc/data/readers.py
-      - src/dygenc/data/star.py
       - src/dygenc/data/agqa.py
+      - src/dygenc/data/embeddings.py   # Laplacian PE
       - src/dygenc/data/episodes.py
       - src/dygenc/data/graphs.py
+      - src/dygenc/data/readers.py
       - src/dygenc/data/shards.py
-      - src/dygenc/data/embeddings.py   # Laplacian PE
+      - src/dygenc/data/star.py
+      - src/dygenc/errors.py
+      - src/dygenc/io.py
+      - src/dygenc/model/config.py
+      - src/dygenc/params.py
+      - src/dygenc/stages/prepare.py
     params:
       - prepare
     outs:
@@ -31,15 +31,14 @@ stages:
     deps:
       - artifacts/shards
       - src/dygenc/cli.py
-      - src/dygenc/errors.py
-      - src/dygenc/io.py
-      - src/dygenc/params.py
-      - src/dygenc/model/config.py
-      - src/dygenc/stages/embed.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
-      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
+      - src/dygenc/errors.py
+      - src/dygenc/io.py
+      - src/dygenc/model/config.py
+      - src/dygenc/params.py
+      - src/dygenc/stages/embed.py
     params:
       - embed
     outs:
@@ -53,22 +52,16 @@ stages:
       - artifacts/shards
       - artifacts/embeddings
       - src/dygenc/cli.py
-      - src/dygenc/errors.py
-      - src/dygenc/io.py
-      - src/dygenc/params.py
-      - src/dygenc/precision.py
-      - src/dygenc/retrieval.py
-      - src/dygenc/tracking.py
-      - src/dygenc/training.py
-      - src/dygenc/stages/align.py
-      - src/dygenc/stages/fitting.py
       - src/dygenc/data/batch.py
       - src/dygenc/data/datamodule.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
-      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
+      - src/dygenc/errors.py
+      - src/dygenc/fitting.py
+      - src/dygenc/io.py
+      - src/dygenc/model/checkpoint.py
       - src/dygenc/model/config.py
       - src/dygenc/model/dygenc.py
       - src/dygenc/model/graph_encoder.py
@@ -76,12 +69,16 @@ stages:
       - src/dygenc/model/projector.py
       - src/dygenc/model/qformer.py
       - src/dygenc/model/temporal.py
+      - src/dygenc/params.py
+      - src/dygenc/precision.py
+      - src/dygenc/stages/align.py
+      - src/dygenc/tracking.py
+      - src/dygenc/training.py
     params:
       - align
       - model.variant
       - model.temporal_encoding
       - model.time_scale
-      - model.frame_context
       - model.sequence_encoder
       - model.num_query_tokens
       - model.graph_dim
@@ -107,23 +104,15 @@ stages:
       - artifacts/embeddings
       - artifacts/align
       - src/dygenc/cli.py
-      - src/dygenc/errors.py
-      - src/dygenc/io.py
-      - src/dygenc/params.py
-      - src/dygenc/precision.py
-      - src/dygenc/retrieval.py
-      - src/dygenc/tracking.py
-      - src/dygenc/training.py
-      - src/dygenc/stages/align.py      # the stage-1 file names
-      - src/dygenc/stages/fitting.py
-      - src/dygenc/stages/train.py
       - src/dygenc/data/batch.py
       - src/dygenc/data/datamodule.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
-      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
+      - src/dygenc/errors.py
+      - src/dygenc/fitting.py
+      - src/dygenc/io.py
       - src/dygenc/model/checkpoint.py
       - src/dygenc/model/config.py
       - src/dygenc/model/dygenc.py
@@ -132,6 +121,11 @@ stages:
       - src/dygenc/model/projector.py
       - src/dygenc/model/qformer.py
       - src/dygenc/model/temporal.py
+      - src/dygenc/params.py
+      - src/dygenc/precision.py
+      - src/dygenc/stages/train.py
+      - src/dygenc/tracking.py
+      - src/dygenc/training.py
     params:
       - model
       - train
@@ -148,25 +142,20 @@ stages:
       - artifacts/model
       - artifacts/shards
       - artifacts/embeddings
+      - src/dygenc/answering.py
       - src/dygenc/cli.py
-      - src/dygenc/errors.py
-      - src/dygenc/io.py
-      - src/dygenc/params.py
-      - src/dygenc/grounding.py
-      - src/dygenc/precision.py
-      - src/dygenc/retrieval.py
-      - src/dygenc/tracking.py
-      - src/dygenc/translation.py
-      - src/dygenc/stages/evaluate.py
-      - src/dygenc/evaluation/metrics.py
-      - src/dygenc/evaluation/metrics   # BLEU / METEOR / BERTScore, loaded as local evaluate modules
       - src/dygenc/data/batch.py
-      - src/dygenc/data/datamodule.py
       - src/dygenc/data/embeddings.py
+      - src/dygenc/data/episodes.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
-      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
+      - src/dygenc/errors.py
+      - src/dygenc/evaluation/metrics.py
+      - src/dygenc/evaluation/passes.py
+      - src/dygenc/evaluation/report.py
+      - src/dygenc/grounding.py
+      - src/dygenc/io.py
       - src/dygenc/model/checkpoint.py
       - src/dygenc/model/config.py
       - src/dygenc/model/dygenc.py
@@ -175,6 +164,13 @@ stages:
       - src/dygenc/model/projector.py
       - src/dygenc/model/qformer.py
       - src/dygenc/model/temporal.py
+      - src/dygenc/params.py
+      - src/dygenc/precision.py
+      - src/dygenc/retrieval.py
+      - src/dygenc/stages/evaluate.py
+      - src/dygenc/tracking.py
+      - src/dygenc/translation.py
+      - src/dygenc/evaluation/metrics   # BLEU / METEOR / BERTScore, loaded as local evaluate modules
     params:
       - evaluate
       - retrieval
@@ -182,9 +178,6 @@ stages:
       - translation
       - runtime.precision
       - runtime.attn_implementation
-      - runtime.merge_lora
-      - runtime.greedy_loop
-      - runtime.draft_answers
       - runtime.max_graphs
       - mlflow.tracking_uri
     outs:
@@ -218,25 +211,17 @@ stages:
     deps:
       - artifacts/model
       - metrics/eval.json
+      - src/dygenc/answering.py
       - src/dygenc/cli.py
-      - src/dygenc/errors.py
-      - src/dygenc/grounding.py
-      - src/dygenc/inference.py
-      - src/dygenc/io.py
-      - src/dygenc/params.py
-      - src/dygenc/precision.py
-      - src/dygenc/registry.py
-      - src/dygenc/retrieval.py
-      - src/dygenc/tracking.py
-      - src/dygenc/translation.py
-      - src/dygenc/stages/register.py
       - src/dygenc/data/batch.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/episodes.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
-      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
+      - src/dygenc/errors.py
+      - src/dygenc/grounding.py
+      - src/dygenc/io.py
       - src/dygenc/model/checkpoint.py
       - src/dygenc/model/config.py
       - src/dygenc/model/dygenc.py
@@ -245,6 +230,13 @@ stages:
       - src/dygenc/model/projector.py
       - src/dygenc/model/qformer.py
       - src/dygenc/model/temporal.py
+      - src/dygenc/params.py
+      - src/dygenc/precision.py
+      - src/dygenc/registry.py
+      - src/dygenc/retrieval.py
+      - src/dygenc/stages/register.py
+      - src/dygenc/tracking.py
+      - src/dygenc/translation.py
     params:
       - registry
       - retrieval
@@ -253,9 +245,6 @@ stages:
       - evaluate.max_new_tokens
       - runtime.precision
       - runtime.attn_implementation
-      - runtime.merge_lora
-      - runtime.greedy_loop
-      - runtime.draft_answers
       - runtime.max_graphs
       - mlflow.tracking_uri
     outs:

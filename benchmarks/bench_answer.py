@@ -1,15 +1,16 @@
 """Benchmark of answering: latency per question at batch 1 (p50 / p95) and batched throughput,
 through the Python API and through the served model, for the reference decoding path (the adapter
-beside the LLM, Hugging Face ``generate``) and the fast one (LoRA merged at load, a plain greedy
-loop over the KV cache that verifies a trie of drafts: the episode's labels and the phrases of the
-training answers), all in one run so that their ratios hold on a shared, noisy machine.
+beside the LLM, Hugging Face ``generate``), each lever of the fast path alone and the fast path
+itself (LoRA merged at load, a plain greedy loop over the KV cache that verifies a trie of drafts:
+the episode's labels and the phrases of the training answers), all in one run so that their
+ratios hold on a shared, noisy machine. The levers are arguments of
+:class:`~dygenc.answering.Answerer`; answering always takes the fast path.
 
 It answers questions of a split of the shards with a trained model folder (default
 ``artifacts/model``, written by ``make demo``), through the same path as ``dygenc answer`` (label
-embedding through the cache, Laplacian PE, optional retrieval, greedy decoding). The served rows
-start ``dygenc serve`` (``mlflow models serve``) on a pyfunc model folder written from the same
-model with each path's settings and time sequential HTTP requests to it, warm. Figures are
-printed and written as JSON to ``--out``.
+embedding through the cache, Laplacian PE, greedy decoding). The served rows start ``dygenc serve``
+(``mlflow models serve``) on a pyfunc model folder written from the same model and time sequential
+HTTP requests to it, warm. Figures are printed and written as JSON to ``--out``.
 
 Run from the repository root after ``make demo``:
 
@@ -37,14 +38,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dygenc.answering import Answerer, AnswerSettings
 from dygenc.data.episodes import episode_record
 from dygenc.data.shards import iter_episodes
-from dygenc.inference import Answerer, AnswerSettings
 from dygenc.io import write_json
 from dygenc.params import load_params
 from dygenc.registry import save_pyfunc
 
-# (name, merge_lora, greedy_loop, draft_answers, attention, phrases): the reference, each lever alone,
+# (name, merge_lora, greedy_loop, drafts, attention, phrases): the reference, each lever alone,
 # the drafts without the phrases of the training answers, and the fast path
 PATHS = [
     ("reference", False, False, False, "eager", True),
@@ -161,13 +162,11 @@ def main() -> None:
     for threads in args.threads:
         torch.set_num_threads(threads)
         for name, merge, loop, drafts, attention, phrases in PATHS:
-            settings = dataclasses.replace(
-                base, merge_lora=merge, greedy_loop=loop, draft_answers=drafts, attn_implementation=attention
-            )
-            answerer = Answerer(args.model, settings)
-            if not phrases:  # the labels and choices alone
-                answerer.config.pop("answer_phrases", None)
-            answer = functools.partial(answerer.answer, retrieval=False)
+            settings = dataclasses.replace(base, attn_implementation=attention)
+            answerer = Answerer(args.model, settings, merge_lora=merge, greedy_loop=loop, drafts=drafts)
+            if drafts and not phrases:  # the labels and choices alone
+                answerer.draft_phrases = []
+            answer = functools.partial(answerer.answer_episode, retrieval=False)
             forwards: list[int] = []
             llm = answerer.model.llm
             llm = llm.get_base_model() if hasattr(llm, "get_base_model") else llm  # the adapter's model
@@ -182,19 +181,13 @@ def main() -> None:
                 {"via": "api", "path": name, "threads": threads, **figures, "same_answers": answers == reference}
             )
     torch.set_num_threads(args.threads[0])
-    fast = dataclasses.replace(base, merge_lora=True, greedy_loop=True, draft_answers=True)
-    reference_settings = dataclasses.replace(
-        base, merge_lora=False, greedy_loop=False, draft_answers=False, attn_implementation="eager"
-    )
-    for name, settings, workers in [
-        ("reference", reference_settings, 1),
-        *[("merged + loop + drafts (params.yaml)", fast, w) for w in args.serve_workers],
-    ]:
-        figures, answers = served(args.model, args.params, settings, workers, pairs, args.batch)
-        print(f"serve {name}, {workers} workers: p50 {figures['latency_p50_ms']:.0f} ms", flush=True)
-        rows.append({"via": "serve", "path": name, "workers": workers, **figures, "same_answers": answers == reference})
-    for row in rows:  # against the reference of the same route
-        ref = next(r for r in rows if r["via"] == row["via"] and r["path"] == "reference")
+    for workers in args.serve_workers:  # what serving answers with: the fast path
+        figures, answers = served(args.model, args.params, base, workers, pairs, args.batch)
+        print(f"serve, {workers} workers: p50 {figures['latency_p50_ms']:.0f} ms", flush=True)
+        path = "merged + loop + drafts (what serving runs)"
+        rows.append({"via": "serve", "path": path, "workers": workers, **figures, "same_answers": answers == reference})
+    ref = next(r for r in rows if r["via"] == "api" and r["path"] == "reference")
+    for row in rows:  # against the reference path through the API, in the same run
         row["p50_speedup"] = ref["latency_p50_ms"] / row["latency_p50_ms"]
     report = {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

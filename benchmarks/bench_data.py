@@ -1,7 +1,7 @@
 """Benchmark of the data pipeline: throughput and footprint of the ``prepare`` and ``embed`` stages.
 
 ``--dataset star`` (the default): two STAR-format samples are written with
-:func:`dygenc.data.sample.write_sample` (same seed): the size in params.yaml
+:func:`dygenc.sample.star.write_sample` (same seed): the size in params.yaml
 (``sample.train_questions`` / ``sample.val_questions``) and one ``--scale`` times larger. For each
 it measures, by wall clock (``time.perf_counter``), in this process:
 
@@ -16,7 +16,7 @@ it measures, by wall clock (``time.perf_counter``), in this process:
 It also times, once, loading the text encoder (the first load includes importing
 sentence-transformers); every cold embed pays a load too.
 
-``--dataset agqa``: AGQA 2.0-format data written by :mod:`dygenc.data.agqa_sample` at each of
+``--dataset agqa``: AGQA 2.0-format data written by :mod:`dygenc.sample.agqa` at each of
 ``--agqa-sizes`` (questions in all, split between train and test as AGQA 2.0 splits them;
 ``full`` is AGQA 2.0's own 1,600,872 + 669,195). Each step runs as the DVC stages run it, in its
 own ``dygenc`` process under ``/usr/bin/time -v``: ``sample --format agqa``, ``prepare`` (train,
@@ -60,11 +60,11 @@ import psutil
 import torch
 
 from dygenc.commands.sample import split_sizes
-from dygenc.data.agqa_sample import AGQA_SIZES, split_videos
 from dygenc.data.embeddings import TextEncoder
-from dygenc.data.sample import write_sample
 from dygenc.io import write_json
 from dygenc.params import Params, load_params
+from dygenc.sample.agqa import AGQA_SIZES, split_videos
+from dygenc.sample.star import write_sample
 from dygenc.stages.embed import run as embed
 from dygenc.stages.prepare import run as prepare
 

@@ -70,7 +70,7 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
     from dygenc.data.batch import Collator
     from dygenc.data.datamodule import batches
     from dygenc.data.embeddings import LabelTable
-    from dygenc.data.prompts import PromptBuilder
+    from dygenc.data.prompts import PromptBuilder, PromptLayouts
     from dygenc.data.shards import QuestionStream, shard_info
     from dygenc.model.checkpoint import build_model
     from dygenc.model.dygenc import GraphPath
@@ -99,7 +99,7 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
             attn_implementation="sdpa" if setting == "naive" else "auto",
         )
         prompts = PromptBuilder(tokenizer, cfg.system_prompt)
-        collate = Collator(table, cfg, params.runtime.max_graphs, prompts, ("answer",))
+        collate = Collator(table, cfg, params.runtime.max_graphs, PromptLayouts(prompts, ["answer"]))
     model.train()
     # the training order: shuffled whole episodes, or questions shuffled across episodes
     by_episode = not setting.endswith("per_question")

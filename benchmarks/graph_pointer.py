@@ -88,7 +88,7 @@ def pointed(generated: str, labels: list[str], vector: np.ndarray, embed, named:
 def split_rows(trained, grounder: Grounder, split: str, shards: str, predictions: dict) -> dict:
     samples = list(QuestionStream(f"{shards}/{split}"))
     vectors, shares = graph_vectors(trained, samples)
-    phrases = trained.config.get("answer_phrases", [])
+    phrases = trained.config["answer_phrases"]
     embed = grounder.embedder.embed
     records = [predictions[split, sample.question.question_id] for sample in samples]
     labels = [episode_labels(sample.frames) for sample in samples]
@@ -103,8 +103,8 @@ def split_rows(trained, grounder: Grounder, split: str, shards: str, predictions
     actions = Grounder.for_model(grounder.embedder, replace(grounder.params, actions=True), trained.config)
     acted = {"attended frame": [], "latest frame": []}
     for sample, text, match, attention in zip(samples, generated, actions.match(generated, labels, shares), shares):
-        acted["attended frame"].append(actions.ground(text, match, sample.frames, attention)[0])
-        acted["latest frame"].append(actions.ground(text, match, sample.frames)[0])
+        acted["attended frame"].append(actions.ground(text, match, sample.frames, attention).grounded)
+        acted["latest frame"].append(actions.ground(text, match, sample.frames).grounded)
     hits: dict[str, dict[str, list[bool]]] = defaultdict(lambda: defaultdict(list))
     for i, (sample, record, episode, match, vector) in enumerate(zip(samples, records, labels, matches, vectors)):
         answers = {"llm": record["prediction"]}

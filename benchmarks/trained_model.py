@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from dygenc.data.batch import Batch, Collator
 from dygenc.data.embeddings import LabelTable
-from dygenc.data.prompts import PromptBuilder
+from dygenc.data.prompts import PromptBuilder, PromptLayouts
 from dygenc.model.checkpoint import load_model
 from dygenc.model.dygenc import DyGEnc
 from dygenc.params import Params, load_params
@@ -38,13 +38,14 @@ def load(args: argparse.Namespace, layouts: tuple[str, ...]) -> Trained:
     """The model of ``args.model`` as evaluation runs it, with a collator of ``layouts``; the graph
     path's vote needs a graph path ending in the text space (``model.projector: aligned``)."""
     params = load_params(args.params)
-    model, tokenizer, config = load_model(args.model, params.runtime.attn_implementation, params.runtime.merge_lora)
+    model, tokenizer, config = load_model(args.model, params.runtime.attn_implementation, merge_lora=True)
     if model.projector is None or model.projector.kind != "aligned":
         raise SystemExit(
             f"{args.model}: the graph path's vote needs model.projector=aligned (a graph path ending in text space)"
         )
     prompts = PromptBuilder(tokenizer, model.config.system_prompt)
-    collate = Collator(LabelTable.load(args.embeddings), model.config, params.runtime.max_graphs, prompts, layouts)
+    table = LabelTable.load(args.embeddings)
+    collate = Collator(table, model.config, params.runtime.max_graphs, PromptLayouts(prompts, layouts))
     return Trained(params, model, config, collate, inference_autocast(model, params.runtime.precision))
 
 

@@ -1,6 +1,6 @@
 """Translation into the training vocabulary beside grounding, on one trained model: open-ended
 and multiple-choice accuracy on the open-vocabulary splits for each setting of ``translation`` and
-``grounding``, answered as ``evaluate`` answers (:class:`~dygenc.stages.evaluate.Evaluator`),
+``grounding``, answered as ``evaluate`` answers (:func:`~dygenc.evaluation.passes.predictions`),
 without the shuffled counterfactual. (The in-vocabulary splits have nothing to translate:
 ``metrics/eval.json`` reports them, as generated and as grounded.) Rows:
 
@@ -26,12 +26,13 @@ import argparse
 import time
 from dataclasses import replace
 
+from dygenc.answering import Answerer, AnswerSettings
+from dygenc.data.embeddings import LabelTable
 from dygenc.data.shards import QuestionStream
 from dygenc.evaluation.metrics import metric_means
-from dygenc.grounding import Grounder
+from dygenc.evaluation.passes import predictions
 from dygenc.io import write_json
 from dygenc.params import load_params
-from dygenc.stages.evaluate import Evaluator
 from dygenc.translation import Translator
 
 SPLITS = ("test_novel_objects", "test_novel_verbs", "val_novel_objects", "val_novel_verbs")
@@ -56,17 +57,22 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/translation.json")
     args = parser.parse_args()
     params = load_params(args.params)
-    evaluator = Evaluator.load(params, args.model, args.embeddings)
-    embedder = evaluator.grounder.embedder
+    settings = AnswerSettings.from_params(params)
+    answerer = Answerer(args.model, settings)
+    table = LabelTable.load(args.embeddings)
     samples = {s: list(QuestionStream(f"{args.shards}/{s}")) for s in SPLITS}
     result: dict[str, dict] = {}
     for name, (grounding, translation) in ROWS.items():
-        grounder = Grounder.for_model(embedder, replace(params.grounding, **grounding), evaluator.config)
-        translator = Translator.for_model(embedder, replace(params.translation, **translation), evaluator.config)
-        variant = replace(evaluator, grounder=grounder, translator=translator)
+        answerer.configure(
+            replace(
+                settings,
+                grounding=replace(params.grounding, **grounding),
+                translation=replace(params.translation, **translation),
+            )
+        )
         result[name] = {}
         for split, questions in samples.items():
-            records = variant.predict(questions, params.evaluate, params.runtime.greedy_loop)
+            records = predictions(answerer, questions, table, params)
             means = metric_means(records)
             result[name][split] = {
                 "accuracy": means["accuracy"],
@@ -77,7 +83,7 @@ def main() -> None:
     print(f"{'(multiple choice)':<42}" + "".join(f"{s:>20}" for s in SPLITS))
     for name, by_split in result.items():
         print(f"{name:<42}" + "".join(f"{by_split[s]['multiple_choice_accuracy']:>20.3f}" for s in SPLITS))
-    translator = Translator.for_model(embedder, params.translation, evaluator.config)
+    translator = Translator.for_model(answerer.embedder, params.translation, answerer.config)
     milliseconds = {}
     for split, questions in samples.items():
         start = time.perf_counter()

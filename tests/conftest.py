@@ -228,8 +228,10 @@ class SampleData:
 
     def batch(self, samples, config, prompts=None, layouts=("answer", "prompt"), max_graphs=256, **kwargs):
         from dygenc.data.batch import Collator
+        from dygenc.data.prompts import PromptLayouts
 
-        return Collator(self.table, config, max_graphs, prompts, layouts if prompts else (), **kwargs)(samples)
+        laid_out = PromptLayouts(prompts, layouts) if prompts else None
+        return Collator(self.table, config, max_graphs, laid_out, **kwargs)(samples)
 
 
 def save_untrained_model(out, params, prepared):

@@ -105,7 +105,7 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> dict:
     log_run(client, experiment, 4_000, train_tags("temporal", "ape"), {"eval/compression": 0.1})  # never evaluated
     log_run(client, experiment, 5_000, train_tags("temporal", "rope", stage="align"), {"eval/accuracy": 0.9})
     log_run(client, experiment, 6_000, train_tags("query_tokens", "k1"), {"eval/accuracy": 0.8})
-    log_run(client, experiment, 7_000, train_tags("open_vocabulary", "subgraph text"), OPEN_VOCABULARY_METRICS)
+    log_run(client, experiment, 7_000, train_tags("open_vocabulary", "translation"), OPEN_VOCABULARY_METRICS)
     return {"uri": uri, "params": write_params(tmp_path, uri), "rope": rope, "te": te}
 
 
@@ -139,18 +139,18 @@ def test_grid_table_prints_and_writes_the_paper_shaped_markdown(store, tmp_path,
 def test_open_vocabulary_table_shows_each_split_and_the_llm_tokens(store, capsys):
     assert main(["--params", str(store["params"]), "grid", "table", "open_vocabulary"]) == 0
     assert capsys.readouterr().out.splitlines() == [
-        "**Grid open_vocabulary (11 variants)**",
+        "**Grid open_vocabulary (6 variants)**",
         "",
         "| Setup | In-vocab test | Novel objects | Novel verbs | LLM tokens | Compr. |",
         "|---|---|---|---|---|---|",
-        "| subgraph text | 0.71 | 0.64 | 0.50 | 31.2 | 0.031x |",
+        "| translation | 0.71 | 0.64 | 0.50 | 31.2 | 0.031x |",
     ]
 
 
 def test_grid_table_of_a_grid_without_runs_has_the_header_only(store, capsys):
     assert main(["--params", str(store["params"]), "grid", "table", "learning"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines == ["**Grid learning (9 variants)**", "", TABLE_HEADER, "|---|---|---|---|---|---|---|---|---|"]
+    assert lines == ["**Grid learning (10 variants)**", "", TABLE_HEADER, "|---|---|---|---|---|---|---|---|---|"]
 
 
 @pytest.mark.parametrize("base_name", ["paper profile", "project"])
@@ -179,22 +179,18 @@ def test_grids_hold_the_papers_variants():
             "no frame offsets",
             "mean pooling",
             "questions one by one",
+            "fixed PE signs",
             "no grounding",
             "paper",
         ],
         "profiles": ["paper"],
         "open_vocabulary": [
             "paper",
-            "renaming",
-            "subgraph text",
             "grounding by text",
             "grounding with the pointer",
             "pointer + the action's verb",
-            "verb renaming + pointer + action",
-            "stage-1 renaming + pointer",
             "translation",
             "translation + pointer + action",
-            "all",
         ],
     }
     paper = variant_params(load_params(PROJECT_PARAMS), GRIDS["profiles"]["paper"])

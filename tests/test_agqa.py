@@ -6,9 +6,9 @@ import pytest
 
 from dygenc.data import agqa
 from dygenc.data.agqa import load_restricted_pickle, read_agqa
-from dygenc.data.agqa_sample import dumps_linked, write_agqa_sample
 from dygenc.data.graphs import DropCounts, assemble_episode
 from dygenc.errors import DataError
+from dygenc.sample.agqa import dumps_linked, write_agqa_sample
 
 ENG = {
     "o1": "person",

@@ -7,9 +7,9 @@ import pytest
 
 from dygenc.cli import main
 from dygenc.data.agqa import load_restricted_pickle
-from dygenc.data.agqa_sample import AG_CONTACT, GERUND, PLURAL, REL_FORMS, VERB_FORMS, split_videos, write_agqa_sample
 from dygenc.data.graphs import normalize_answer
 from dygenc.data.shards import iter_episodes
+from dygenc.sample.agqa import AG_CONTACT, GERUND, PLURAL, REL_FORMS, VERB_FORMS, split_videos, write_agqa_sample
 
 FIELDS = [
     "question",

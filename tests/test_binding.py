@@ -19,8 +19,8 @@ from dygenc.data.batch import Collator
 from dygenc.data.embeddings import LabelTable, laplacian_pe
 from dygenc.data.graphs import Episode, Frame, Graph, Question
 from dygenc.data.shards import QuestionSample, expand_questions
+from dygenc.evaluation.passes import shuffled_graphs
 from dygenc.model.dygenc import GraphPath
-from dygenc.stages.evaluate import shuffled_graphs
 from dygenc.training import GraphAlignmentModule, choice_logits
 
 pytestmark = [

@@ -5,7 +5,7 @@ import pytest
 from conftest import write_star
 
 from dygenc.cli import main
-from dygenc.data.sample import NOVEL_SPLITS as NOVEL
+from dygenc.sample.star import NOVEL_SPLITS as NOVEL
 
 PROJECT_PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
 

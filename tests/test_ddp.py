@@ -18,7 +18,7 @@ from dygenc.cli import main
 from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import LabelTable
-from dygenc.data.prompts import PromptBuilder
+from dygenc.data.prompts import PromptBuilder, PromptLayouts
 from dygenc.data.shards import QuestionStream
 from dygenc.model.checkpoint import load_model
 from dygenc.model.dygenc import GraphPath
@@ -147,7 +147,7 @@ def test_two_processes_train_align_and_train_as_one(prepared, tiny_llm_dir, tmp_
     # stage 2's best validation loss is the whole split's mean over answer tokens
     model, tokenizer, config = load_model(tmp_path / "model", "eager")
     prompts = PromptBuilder(tokenizer, params.model.system_prompt)
-    collate = Collator(table, params.model, 256, prompts, ("answer",))
+    collate = Collator(table, params.model, 256, PromptLayouts(prompts, ["answer"]))
     trained = DyGEncModule(model, params.train, prompts)
     model.eval()
     total, tokens = 0.0, 0

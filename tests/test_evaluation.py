@@ -137,7 +137,7 @@ def test_pcst_retrieval_keeps_the_query_relevant_nodes(tmp_path):
 def test_shuffled_graphs_never_pair_a_question_with_its_own_episode(prepared):
     from conftest import SampleData
 
-    from dygenc.stages.evaluate import shuffled_graphs
+    from dygenc.evaluation.passes import shuffled_graphs
 
     samples = SampleData(prepared).questions("val")
     shuffled = shuffled_graphs(samples, seed=3)
@@ -206,6 +206,8 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert summary["mc_acc"] == test["metrics"]["multiple_choice_accuracy"]
     assert summary["exact"] == test["metrics"]["exact_match"]
     assert {"shuffled", "Interaction", "eval_s", "train_s"} <= set(summary)
+    assert summary["novel_obj"] == saved["test_novel_objects"]["metrics"]["accuracy"]
+    assert summary["novel_verb"] == saved["test_novel_verbs"]["metrics"]["accuracy"]
 
 
 def test_metrics_of_a_record():
@@ -249,17 +251,14 @@ def test_multiple_choice_adds_the_graph_paths_attention_on_the_label_a_choice_na
 
     import torch
 
+    from dygenc.answering import choice_scores
     from dygenc.data.graphs import Frame
     from dygenc.grounding import LabelAttention
-    from dygenc.stages.evaluate import choice_scores
 
     frames = [Frame("1", 0.0, Graph(("person", "cup", "kettle", "box"), ((0, 2, "holding"),)))]
-    samples = [SimpleNamespace(frames=frames)] * 2
-    batch = SimpleNamespace(
-        size=2,
-        choice_tokens=SimpleNamespace(question_of=torch.tensor([0, 0, 0, 1, 1])),
-        records=[{"choices": ["The cup.", "The kettle.", "The box."]}, {"choices": ["Took kettle.", "Took box."]}],
-    )
+    choices = [["The cup.", "The kettle.", "The box."], ["Took kettle.", "Took box."]]
+    samples = [SimpleNamespace(frames=frames, question=SimpleNamespace(choices=c)) for c in choices]
+    batch = SimpleNamespace(size=2, choice_tokens=SimpleNamespace(question_of=torch.tensor([0, 0, 0, 1, 1])))
     model = SimpleNamespace(choice_logprobs=lambda batch, prefix: torch.tensor([-1.0, -1.2, -3.0, -0.5, -0.6]))
     shares = [LabelAttention({"cup": {0: 0.1}, "kettle": {0: 0.5}, "box": {0: 0.0}}), LabelAttention({"box": {0: 0.2}})]
     assert choice_scores(model, batch, None, samples, shares, 0.0) == [0, 0]

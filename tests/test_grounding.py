@@ -29,8 +29,13 @@ def test_episode_labels_leave_out_the_person_and_repeats():
     assert episode_labels(frames) == ["kettle", "stove", "marker"]
 
 
+RELATIONS = ["near", "holding"]
+
+
 def test_an_answer_outside_the_episode_is_mapped_to_its_nearest_label(embedder):
-    grounder = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True))
+    grounder = Grounder(
+        embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True), RELATIONS
+    )
     labels = ["washcloth", "screwdriver", "whiteboard"]
     answers = ["Took the towel.", "took towel", "The washcloth.", "rinsed washcloth", "The galaxy."]
     near, bare, exact, verb_phrase, far = grounder.match(answers, [labels] * 5)
@@ -41,7 +46,9 @@ def test_an_answer_outside_the_episode_is_mapped_to_its_nearest_label(embedder):
     assert exact.exact and grounder.ground_object(answers[2], exact) == "The washcloth."
     assert verb_phrase.exact and grounder.ground_object(answers[3], verb_phrase) == "rinsed washcloth"
     # below the threshold the answer stays as generated
-    strict = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=0.0, actions=True))
+    strict = Grounder(
+        embedder, GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=0.0, actions=True), RELATIONS
+    )
     assert strict.ground_object(answers[4], far) == "The galaxy."
     assert grounder.match(["The box."], [[]]) == [None]
 
@@ -52,7 +59,7 @@ def test_a_located_match_names_the_frames_and_node_ids(embedder):
         Frame("000020", 1.0, Graph(("person", "stove", "kettle"), ((2, 1, "on"),))),
         Frame("000030", 2.0, Graph(("person", "stove"), ())),
     ]
-    (match,) = Grounder(embedder, GroundingParams(True, 0.3, 0.0, True)).match(
+    (match,) = Grounder(embedder, GroundingParams(True, 0.3, 0.0, True), RELATIONS).match(
         ["The teapot."], [episode_labels(frames)]
     )
     located = match.located(frames)
@@ -65,15 +72,21 @@ def test_the_graph_paths_pointer_chooses_the_label_its_attention_found(embedder)
     screwdriver outvotes it at pointer weight 10, not at weight 0; an exact answer stays exact."""
     labels = ["washcloth", "screwdriver", "whiteboard"]
     attention = [LabelAttention({"washcloth": {0: 0.1}, "screwdriver": {0: 0.4, 1: 0.2}, "whiteboard": {1: 0.05}})]
-    text_only = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True))
-    pointer = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=10.0, actions=True))
+    text_only = Grounder(
+        embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True), RELATIONS
+    )
+    pointer = Grounder(
+        embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=10.0, actions=True), RELATIONS
+    )
     (plain,) = text_only.match(["took towel"], [labels], attention)
     (pointed,) = pointer.match(["took towel"], [labels], attention)
     assert plain.label == "washcloth" and pointed.label == "screwdriver"
     assert pointer.ground_object("took towel", pointed) == "took screwdriver"
     # the text cosine of the label it chose, and the nearest label's, which min_similarity gates
     assert pointed.similarity < plain.similarity and pointed.closest == pytest.approx(plain.similarity)
-    strict = Grounder(embedder, GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=10.0, actions=True))
+    strict = Grounder(
+        embedder, GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=10.0, actions=True), RELATIONS
+    )
     (far,) = strict.match(["The galaxy."], [labels], attention)
     assert far.label == "screwdriver" and strict.ground_object("The galaxy.", far) == "The galaxy."  # names no object
     (unpointed,) = pointer.match(["took towel"], [labels])  # no attention given: text alone
@@ -116,33 +129,34 @@ def test_an_answers_verb_that_no_action_of_the_episode_has_takes_the_action_on_i
     the verb becomes the action on the edge to the node the answer names, inflected alike, from the
     frame the pointer weighs most for that node (the latest without it); a verb the episode has, an
     answer without a verb and a node without actions stay as they are."""
-    grounder = Grounder(embedder, GroundingParams(True, 0.3, 1.0, True), relations=["near", "holding"])
+    grounder = Grounder(embedder, GroundingParams(True, 0.3, 1.0, True), relations=RELATIONS)
     answers = ["Held the pillow.", "tidied up pillow", "Turned on the lamp.", "Cut the pillow.", "The pillow."]
     labels = [episode_labels(ACTION_FRAMES)] * len(answers)
     matches = grounder.match(answers, labels)
     early = LabelAttention({"pillow": {0: 0.5, 2: 0.1}, "lamp": {2: 0.2}})
     grounded = [grounder.ground(a, m, ACTION_FRAMES) for a, m in zip(answers, matches)]
-    assert [text for text, _ in grounded] == [
+    assert [g.generated for g in grounded] == answers
+    assert [g.grounded for g in grounded] == [
         "Hid the pillow.",  # the latest of the pillow's actions
         "hid pillow",  # the generated particle goes with its verb
         "Switched on the lamp.",  # the action's own particle comes with it
         "Cut the pillow.",  # cut is an action of the episode: the model's choice stands
         "The pillow.",
     ]
-    text, action = grounder.ground(answers[0], matches[0], ACTION_FRAMES, early)
-    assert text == "Cut the pillow." and action.action == "cut" and action.frame == 0
-    assert action.located(ACTION_FRAMES) == {"label": "cut", "frame_id": "10"}
-    assert grounded[2][1].located(ACTION_FRAMES) == {"label": "switch on", "frame_id": "30"}
-    assert grounded[3][1] is None and grounded[4][1] is None
-    # off, or for a model that recorded no relations, answers keep their verbs
-    off = Grounder(embedder, GroundingParams(True, 0.3, 1.0, False), relations=["near", "holding"])
-    unknown = Grounder(embedder, GroundingParams(True, 0.3, 1.0, True))
-    for other in (off, unknown):
-        assert other.ground(answers[0], matches[0], ACTION_FRAMES) == ("Held the pillow.", None)
+    pointed = grounder.ground(answers[0], matches[0], ACTION_FRAMES, early)
+    assert pointed.grounded == "Cut the pillow." and pointed.action.action == "cut" and pointed.action.frame == 0
+    assert pointed.node == matches[0] and pointed.action.located(ACTION_FRAMES) == {"label": "cut", "frame_id": "10"}
+    assert grounded[2].action.located(ACTION_FRAMES) == {"label": "switch on", "frame_id": "30"}
+    assert grounded[3].action is None and grounded[4].action is None
+    # off, answers keep their verbs
+    off = Grounder(embedder, GroundingParams(True, 0.3, 1.0, False), relations=RELATIONS)
+    kept = off.ground(answers[0], matches[0], ACTION_FRAMES)
+    assert (kept.grounded, kept.action) == ("Held the pillow.", None)
     # a node with no action edge (the lamp is only near in frame 10) keeps the verb
     only_near = ACTION_FRAMES[:1]
     (match,) = grounder.match(["Held the lamp."], [episode_labels(only_near)])
-    assert grounder.ground("Held the lamp.", match, only_near) == ("Held the lamp.", None)
+    kept = grounder.ground("Held the lamp.", match, only_near)
+    assert (kept.grounded, kept.action) == ("Held the lamp.", None)
 
 
 def test_an_answer_training_gave_without_a_label_is_never_grounded(embedder):
@@ -150,9 +164,11 @@ def test_an_answer_training_gave_without_a_label_is_never_grounded(embedder):
     *before* without naming a label keeps it, and still grounds an answer naming an object."""
     params = GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True)
     labels = [["book", "food"]] * 2
-    plain = Grounder(embedder, params)
-    known = Grounder.for_model(embedder, params, {"label_free_answers": ["before", "yes"]})
+    plain = Grounder(embedder, params, RELATIONS)
+    known = Grounder.for_model(
+        embedder, params, {"relation_labels": RELATIONS, "label_free_answers": ["before", "yes"]}
+    )
     assert all(m is not None for m in plain.match(["Before.", "The novel."], labels))
     before, novel = known.match(["Before.", "The novel."], labels)
-    assert before is None and known.ground("Before.", before) == ("Before.", None)
+    assert before is None and known.ground("Before.", before).grounded == "Before."
     assert novel.label == "book" and known.ground_object("The novel.", novel) == "The book."

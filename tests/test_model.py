@@ -172,20 +172,6 @@ def test_each_distinct_graph_of_a_batch_is_encoded_once(tiny_params, data):
     assert int((batch.graphs.sequence >= 0).sum()) == per_question
 
 
-def test_frame_context_starts_as_the_paper_and_reads_the_neighbouring_frames():
-    from dygenc.model.temporal import FrameContext
-
-    torch.manual_seed(0)
-    tokens, padding = torch.randn(2, 5, 8), torch.tensor([[False] * 5, [False] * 3 + [True] * 2])
-    context = FrameContext(8, window=2)
-    assert torch.equal(context(tokens, padding)[0], tokens[0])  # zero maps: the tokens unchanged
-    with torch.no_grad():
-        context.after[0].weight.copy_(torch.eye(8))
-    mixed = context(tokens, padding)
-    assert torch.allclose(mixed[0, 1], tokens[0, 1] + tokens[0, 2])  # frame 1 now holds frame 2
-    assert torch.allclose(mixed[1, 2], tokens[1, 2])  # nothing from past the end of a sequence
-
-
 def test_rope_depends_on_relative_time_only():
     rope = RotaryTimeEncoding(16, 100.0)
     x, y = torch.randn(1, 1, 16), torch.randn(1, 1, 16)
@@ -267,13 +253,33 @@ def test_a_sequence_longer_than_the_cap_is_refused_at_load_time(tiny_params, dat
 
 def model_info(data) -> dict:
     """What the train stage records beside a saved model, for the sample's data."""
+    from dygenc.data.shards import training_vocabulary
+
     return {
         "feature_dim": data.feature_dim,
         "question_dim": data.table.dim,
         "text_encoder": "x",
         "text_encoder_dtype": "float64",
         "lap_pe_k": 4,
+        **training_vocabulary(data.shards),
     }
+
+
+def test_a_model_of_another_format_is_refused_naming_both_versions(tiny_params, data, tmp_path):
+    import json
+
+    from dygenc.errors import DataError
+    from dygenc.model.checkpoint import FORMAT_VERSION, read_config
+
+    model, _ = model_for(tiny_params, data)
+    save_model(tmp_path / "model", model, model_info(data))
+    assert read_config(tmp_path / "model")["format_version"] == FORMAT_VERSION
+    config = tmp_path / "model" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "format_version": FORMAT_VERSION - 1}))
+    with pytest.raises(
+        DataError, match=f"a model of format {FORMAT_VERSION - 1}; this dygenc reads format {FORMAT_VERSION}"
+    ):
+        load_model(tmp_path / "model", "eager")
 
 
 def test_checkpoint_round_trip_and_mismatch_names_both_sides(tiny_params, data, tmp_path):
@@ -335,9 +341,7 @@ def test_learning_switches_build_their_modules_and_off_is_the_paper(tiny_params,
         qformer=dataclasses.replace(qformer, question_aware=False, frame_offsets=0),
     )
     path = paper.graph_path
-    assert path.encoder.pool is None and path.context is None and path.sequence_encoder.offset_proj is None
-    with_context, _ = model_for(tiny_params, data, frame_context=2)
-    assert len(with_context.graph_path.context.after) == 2
+    assert path.encoder.pool is None and path.sequence_encoder.offset_proj is None
     asking = dataclasses.replace(gnn, pooling="question")
     per_question, prompts = model_for(tiny_params, data, gnn=asking)
     batch = small_batch(data, per_question, prompts, n=4)

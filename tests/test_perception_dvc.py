@@ -1,5 +1,5 @@
-"""The robot pipeline (robot/dvc.yaml) is off by default: `dvc repro` of the project runs only the
-main pipeline, and the robot stages run when named."""
+"""The robot pipeline (robot/dvc.yaml) is a DVC project of its own inside this one: `dvc repro` and
+`dvc status` of the project see only the main pipeline, and `dvc --cd robot repro` runs the robot's."""
 
 import os
 import shutil
@@ -31,18 +31,19 @@ def project(tmp_path_factory):
     return root
 
 
-def test_dvc_repro_of_the_project_does_not_run_the_robot_pipeline(project):
+def test_dvc_repro_and_status_of_the_project_never_see_the_robot_pipeline(project):
     # --dry lists every stage that would run; -k goes on past the stages whose inputs a dry run lacks
-    main = dvc("repro", "--dry", "-k", cwd=project)
+    main = dvc("repro", "--dry", "-k", "--all-pipelines", cwd=project)
     assert "Running stage 'prepare'" in main and "robot" not in main
-    everything = dvc("repro", "--dry", "-k", "--all-pipelines", cwd=project)  # DVC does see it when asked
-    assert "Running stage 'prepare'" in everything and "Running stage 'robot/dvc.yaml:robot_episodes'" in everything
+    assert "robot" not in dvc("status", cwd=project)
 
 
-def test_the_robot_pipeline_runs_when_named(project):
-    robot = dvc("repro", "--dry", "-k", "robot/dvc.yaml", cwd=project)
-    assert "Running stage 'robot/dvc.yaml:robot_episodes'" in robot
-    assert "dygenc perceive data/robot/*.mp4 --questions data/robot/questions.jsonl" in robot
+def test_the_robot_pipeline_runs_from_its_own_folder(project):
+    robot = dvc("--cd", "robot", "repro", "--dry", "-k", cwd=project)
+    assert "Running stage 'robot_episodes'" in robot
+    assert (
+        "dygenc --params ../params.yaml perceive ../data/robot/*.mp4 --questions ../data/robot/questions.jsonl" in robot
+    )
     assert "Running stage 'prepare'" not in robot  # the main pipeline stays as it is
 
 
@@ -57,7 +58,9 @@ def test_the_robot_prepare_stage_prepares_an_episode_file(tmp_path, monkeypatch)
     cmd = yaml.safe_load((ROOT / "robot" / "dvc.yaml").read_text())["stages"]["robot_prepare"]["cmd"]
     argv = shlex.split(cmd)[1:]
     argv[argv.index("--raw") + 1] = str(ROOT / "examples" / "episode.jsonl")
-    monkeypatch.chdir(tmp_path)
-    assert main(["--params", str(ROOT / "params.yaml"), *argv]) == 0
-    assert (tmp_path / "artifacts" / "robot" / "shards" / "val").is_dir()
-    assert (tmp_path / "metrics" / "robot_prepare.json").is_file()
+    (tmp_path / "robot").mkdir()
+    shutil.copy(ROOT / "params.yaml", tmp_path / "params.yaml")
+    monkeypatch.chdir(tmp_path / "robot")  # where DVC runs it
+    assert main(argv) == 0
+    assert (tmp_path / "robot" / "shards" / "val").is_dir()
+    assert (tmp_path / "robot" / "prepare.json").is_file()

@@ -66,44 +66,25 @@ def test_clean_text_tokenizes_as_the_whole_prompt_would(prompts):
     )
 
 
-def test_the_retrieved_subgraph_follows_the_soft_tokens_as_text(prompts, prepared):
-    from dataclasses import replace
+def test_the_layouts_lay_out_each_use_of_the_same_prompts(prompts):
+    from dygenc.data.prompts import PromptInput, PromptLayouts
 
-    from conftest import TINY_MODEL, SampleData, project_params
-
-    from dygenc.retrieval import episode_graph, subgraph_text
-
-    data = SampleData(prepared)
-    samples = data.questions("test", 8)
-    config = project_params(**TINY_MODEL).model
-    hybrid = replace(config, subgraph_text=replace(config.subgraph_text, enabled=True, topk=3, topk_e=3))
-    plain = data.batch(samples, config, prompts, ("prompt",), count_text_tokens=True)
-    batch = data.batch(samples, hybrid, prompts, ("prompt",), count_text_tokens=True)
-    for b, (sample, record, before) in enumerate(zip(samples, batch.records, plain.records)):
-        union = episode_graph(sample.frames)
-        triplets = {f"{union.nodes[s]} {label} {union.nodes[t]}" for s, t, label in union.edges}
-        note = subgraph_text(sample, data.table, hybrid.subgraph_text)
-        parts = note.split("; ")
-        assert note and all(p in triplets or p in union.nodes for p in parts), parts
-        assert len(parts) < len(union.edges)  # a subgraph, not the episode's text
-        ids = batch.prompt_tokens.input_ids[b][batch.prompt_tokens.attention_mask[b].bool()].tolist()
-        text = prompts.tokenizer.decode(ids)
-        assert f"</graph> ({note}), {sample.question.question}" in text
-        assert record["subgraph_text_tokens"] == prompts.count_tokens(f" ({note})") > 0
-        assert record["graph_tokens"] == before["graph_tokens"] + record["subgraph_text_tokens"]
-        assert before["subgraph_text_tokens"] == 0 and record["graph_tokens"] < record["full_text_tokens"] / 5
-    # the soft-token slots are still where the soft tokens go
-    assert batch.prompt_tokens.soft_dst.numel() == plain.prompt_tokens.soft_dst.numel()
-
-
-def test_the_union_of_a_sequence_keeps_each_label_and_triplet_once():
-    from dygenc.data.graphs import Frame, Graph
-    from dygenc.retrieval import episode_graph
-
-    frames = [
-        Frame("1", 0.0, Graph(("person", "kettle"), ((0, 1, "holding"),))),
-        Frame("2", 1.0, Graph(("stove", "person", "kettle"), ((1, 2, "holding"), (2, 0, "on")))),
+    inputs = [
+        PromptInput("Which object was opened?", "box", ["box", "door"], ["box", "door", "table"], soft_tokens=1),
+        PromptInput("What did they take?", "cup", [], ["cup"], soft_tokens=1),
     ]
-    union = episode_graph(frames)
-    assert union.nodes == ("person", "kettle", "stove")
-    assert union.edges == ((0, 1, "holding"), (1, 2, "on"))
+    laid_out = PromptLayouts(prompts, PromptLayouts.KINDS, draft_phrases=["took"])(inputs)
+    answer, prompt = laid_out["answer_tokens"], laid_out["prompt_tokens"]
+    assert answer.targets.tolist() == prompts.answer_ids("box") + prompts.answer_ids("cup")
+    assert prompt.targets.numel() == 0 and bool(prompt.attention_mask[:, -1].all())  # left-padded: ends aligned
+    assert answer.soft_dst.numel() == prompt.soft_dst.numel() == 2  # one soft token a question, in each layout
+    choices = laid_out["choice_tokens"]
+    assert choices.question_of.tolist() == [0, 0] and choices.input_ids[0, 0] == prompts.answer_ids("box")[0]
+    drafts = laid_out["answer_drafts"]
+    assert len(drafts[0].opening) == 3 and drafts[1].phrase_opening == [prompts.plain("took")]
+    answering = PromptLayouts.answering(prompts, choices=True)(inputs)
+    assert set(answering) == {"prompt_tokens", "choice_tokens", "answer_drafts"}
+    with pytest.raises(ValueError, match="continue the prompt layout"):
+        PromptLayouts(prompts, ["answer", "choices"])
+    with pytest.raises(ValueError, match="unknown layouts"):
+        PromptLayouts(prompts, ["subgraph"])

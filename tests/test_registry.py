@@ -225,18 +225,18 @@ def fetching() -> dict:
 def test_explain_names_the_node_and_the_attended_frames(saved_model):
     from dataclasses import replace
 
-    from dygenc.inference import Answerer, AnswerSettings
+    from dygenc.answering import Answerer, AnswerSettings
     from dygenc.params import TranslationParams
 
     model_dir, params = saved_model
     untranslated = TranslationParams(objects=False, actions=False, context_weight=0.0)
     answerer = Answerer(model_dir, replace(AnswerSettings.from_params(params), translation=untranslated))
     ep = fetching()
-    (plain,) = answerer.answer(ep)
-    (out,) = answerer.answer(ep, explain=True)
+    (plain,) = answerer.answer_episode(ep)
+    (out,) = answerer.answer_episode(ep, explain=True)
     assert out["answer"] == plain["answer"] and "explanation" not in plain
     answerer.prompts.decode = lambda ids: ["took the kettle"] * len(ids)  # what a trained model would say
-    (out,) = answerer.answer(ep, explain=True)
+    (out,) = answerer.answer_episode(ep, explain=True)
     node, attended = out["explanation"]["node"], out["explanation"]["attended_frames"]
     assert node["label"] == "kettle" and node["exact"]
     # no action of the episode is a taking: the verb is the one on the person's edge to the kettle
@@ -253,7 +253,7 @@ def test_explain_names_the_node_and_the_attended_frames(saved_model):
 def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
     from dataclasses import replace
 
-    from dygenc.inference import Answerer, AnswerSettings
+    from dygenc.answering import Answerer, AnswerSettings
     from dygenc.params import GroundingParams, TranslationParams
 
     model_dir, params = saved_model
@@ -264,19 +264,19 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
     )
     answerer = Answerer(model_dir, settings)
     answerer.prompts.decode = lambda ids: ["picked up the teapot", "turned on the coffee maker"][: len(ids)]
-    out = answerer.answer(episode(), ["What was held?", "Which machine was switched on?"])
+    out = answerer.answer_episode(episode(), ["What was held?", "Which machine was switched on?"])
     assert [o["generated"] for o in out] == ["picked up the teapot", "turned on the coffee maker"]
     assert [o["answer"] for o in out] == ["picked up the kettle", "turned on the espresso machine"]
 
 
 def test_an_episode_of_unseen_labels_is_asked_in_training_labels_and_answered_in_its_own(saved_model):
+    from dygenc.answering import Answerer, AnswerSettings
     from dygenc.data.graphs import inflect_like
-    from dygenc.inference import Answerer, AnswerSettings
 
     model_dir, params = saved_model
     answerer = Answerer(model_dir, AnswerSettings.from_params(params))  # the demo's: both translated
     config = answerer.config
-    (first,) = answerer.answer(fetching(), ["What did the person do with the kettle?"], explain=True)
+    (first,) = answerer.answer_episode(fetching(), ["What did the person do with the kettle?"], explain=True)
     translated = first["explanation"]["translated"]
     # every label the training split lacks takes a distinct training label the episode does not use
     assert set(translated["objects"]) == {"espresso machine", "kettle", "stove"}
@@ -286,7 +286,7 @@ def test_an_episode_of_unseen_labels_is_asked_in_training_labels_and_answered_in
     # what a trained model would say about the episode it was asked: in the training labels
     kettle, fetch = translated["objects"]["kettle"], translated["actions"]["fetch"]
     answerer.prompts.decode = lambda ids: [f"{inflect_like(fetch, 'took')} the {kettle}"] * len(ids)
-    (out,) = answerer.answer(fetching(), ["What did the person do with the kettle?"], explain=True)
+    (out,) = answerer.answer_episode(fetching(), ["What did the person do with the kettle?"], explain=True)
     assert out["answer"] == "fetched the kettle" and out["question"] == "What did the person do with the kettle?"
     assert out["explanation"]["node"]["label"] == "kettle" and out["explanation"]["node"]["exact"]
     assert out["explanation"]["node"]["frames"] == ["1", "2"]  # the episode's own frames that hold the kettle
@@ -295,7 +295,7 @@ def test_an_episode_of_unseen_labels_is_asked_in_training_labels_and_answered_in
 def test_an_episode_may_carry_reference_answers_and_choices_that_name_no_label(saved_model):
     """The collator embeds a question's answer and choices too: those of an episode's own qa
     (a robot's logged reference answers) are embedded with its labels, whatever they say."""
-    from dygenc.inference import Answerer, AnswerSettings
+    from dygenc.answering import Answerer, AnswerSettings
 
     model_dir, params = saved_model
     answerer = Answerer(model_dir, AnswerSettings.from_params(params))
@@ -306,7 +306,7 @@ def test_an_episode_may_carry_reference_answers_and_choices_that_name_no_label(s
             "choices": ["Switched on the espresso machine.", "Descaled the espresso machine."],
         }
     ]
-    (out,) = answerer.answer(episode(qa=qa))
+    (out,) = answerer.answer_episode(episode(qa=qa))
     assert out["question"] == qa[0]["question"] and isinstance(out["answer"], str)
 
 

@@ -8,7 +8,8 @@ import pytest
 import yaml
 
 from dygenc.data.graphs import DropCounts, normalize_answer
-from dygenc.data.sample import (
+from dygenc.data.star import read_star
+from dygenc.sample.star import (
     NOVEL_OBJECTS,
     NOVEL_SPLITS,
     NOVEL_VERB_FORMS,
@@ -19,7 +20,6 @@ from dygenc.data.sample import (
     answer_prior_accuracy,
     write_sample,
 )
-from dygenc.data.star import read_star
 
 ROOT = Path(__file__).resolve().parents[1]
 

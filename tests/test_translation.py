@@ -111,11 +111,24 @@ def test_an_answer_in_training_labels_is_told_in_the_episodes_own():
     assert translation.restore("drank", None) == "sipped"
 
 
-def test_switches_off_and_a_model_without_its_training_labels_leave_the_episode_as_it_is(embedder):
+def test_switched_off_it_leaves_the_episode_as_it_is(embedder):
     sample = wiping()
-    for off in (translator(embedder, objects=False, actions=False), translator(embedder, config={})):
-        assert not off
-        (asked,), (translation,) = off([sample])
-        assert asked is sample and not translation
+    off = translator(embedder, objects=False, actions=False)
+    assert not off
+    (asked,), (translation,) = off([sample])
+    assert asked is sample and not translation
     objects_only = translator(embedder, actions=False).translation(sample.frames)
     assert objects_only.objects and not objects_only.actions
+
+
+def test_renaming_a_sample_renames_labels_whole_words_and_every_form_of_a_verb():
+    from dygenc.translation import rename_sample, rename_text
+
+    sample = wiping()
+    renamed = rename_sample(sample, {"book": "box"}, {"sip": "drink"})
+    assert renamed.frames[0].graph.nodes == ("person", "whiteboard", "mug", "box")
+    assert renamed.frames[1].graph.edges[0] == (0, 2, "holding, drinking_from, drink")
+    assert renamed.question.answer == "Drank from the mug."  # the past of sip becomes the past of drink
+    assert renamed.question.choices == ["Drank from the mug.", "Wiped the box."]
+    assert renamed.lap_pe is sample.lap_pe and renamed.t_norm == sample.t_norm  # structure and times kept
+    assert rename_text("The booklet and the book.", {"book": "box"}) == "The booklet and the box."

@@ -28,7 +28,6 @@ _NO_GRAPH = {
     "align.enabled": False,
     "model.projector": "mlp",
 }
-_RENAMING = {"embed.rename_words": 5000, "train.rename_labels": 0.5}
 # The paper's architecture and recipe (profiles/paper.yaml: no stage 1, question-agnostic queries,
 # mean pooling, an MLP projector, one learning rate of 2e-5, a warm-up epoch, 5 epochs).
 _PAPER = overlay_settings(PROFILES / "paper.yaml")
@@ -71,17 +70,16 @@ GRIDS: dict[str, dict[str, dict]] = {
         "no frame offsets": {"model.qformer.frame_offsets": 0},
         "mean pooling": {"model.gnn.pooling": "mean"},
         "questions one by one": {"align.episode_batches": False, "train.episode_batches": False},
+        "fixed PE signs": {"align.flip_pe_signs": False, "train.flip_pe_signs": False},
         "no grounding": {"grounding.enabled": False},
         "paper": dict(_PAPER),
     },
     # whole recipes: the paper's, for comparison
     "profiles": {"paper": dict(_PAPER)},
-    # objects and verbs never seen in training (the sample's test_novel_* splits): each mechanism alone, then all
+    # objects and verbs never seen in training (the sample's test_novel_* splits): each mechanism, alone and together
     # (each names grounding and translation: the demo's params.yaml does both, the paper neither)
     "open_vocabulary": {
         "paper": {"grounding.enabled": False, **_UNTRANSLATED},
-        "renaming": {**_RENAMING, "grounding.enabled": False, **_UNTRANSLATED},
-        "subgraph text": {"model.subgraph_text.enabled": True, "grounding.enabled": False, **_UNTRANSLATED},
         "grounding by text": {
             "grounding.enabled": True,
             "grounding.pointer_weight": 0.0,
@@ -90,32 +88,10 @@ GRIDS: dict[str, dict[str, dict]] = {
         },
         "grounding with the pointer": {"grounding.enabled": True, "grounding.actions": False, **_UNTRANSLATED},
         "pointer + the action's verb": {"grounding.enabled": True, "grounding.actions": True, **_UNTRANSLATED},
-        "verb renaming + pointer + action": {
-            "embed.rename_words": 5000,
-            "train.rename_verbs": 0.5,
-            "grounding.enabled": True,
-            "grounding.actions": True,
-            **_UNTRANSLATED,
-        },
-        "stage-1 renaming + pointer": {
-            "embed.rename_words": 5000,
-            "align.rename_labels": 0.5,
-            "grounding.enabled": True,
-            "grounding.actions": False,
-            **_UNTRANSLATED,
-        },
         "translation": {"grounding.enabled": False, "translation.objects": True, "translation.actions": True},
         "translation + pointer + action": {
             "grounding.enabled": True,
             "grounding.actions": True,
-            "translation.objects": True,
-            "translation.actions": True,
-        },
-        "all": {
-            **_RENAMING,
-            "train.rename_verbs": 0.5,
-            "model.subgraph_text.enabled": True,
-            "grounding.enabled": True,
             "translation.objects": True,
             "translation.actions": True,
         },

@@ -143,6 +143,17 @@ class ActionMatch:
         return {"label": self.action, "frame_id": frames[self.frame].frame_id}
 
 
+@dataclass
+class GroundedAnswer:
+    """An answer as generated and as grounded, with the label it names (``node``) and the action
+    its verb was given (``action``; None where it kept its verb)."""
+
+    generated: str
+    grounded: str
+    node: Match | None
+    action: ActionMatch | None
+
+
 class Grounder:
     """Matches answers to episode labels through the (cached) text encoder."""
 
@@ -150,22 +161,21 @@ class Grounder:
         self,
         embedder: Embedder,
         params: GroundingParams,
-        relations: Iterable[str] | None = None,
+        relations: Iterable[str],
         label_free_answers: Iterable[str] = (),
     ) -> None:
-        """``relations``: the model's training relations (``relation_labels`` of its config); without
-        them (a model saved before they were recorded) answers keep their verbs.
-        ``label_free_answers``: the training answers that name no label (normalized), which are
-        never grounded."""
+        """``relations``: the model's training relations (``relation_labels`` of its config), never
+        taken for an action; ``label_free_answers``: the training answers that name no label
+        (normalized), which are never grounded."""
         self.embedder = embedder
         self.params = params
-        self.relations = frozenset(relations) if relations is not None else None
+        self.relations = frozenset(relations)
         self.label_free = frozenset(label_free_answers)
 
     @classmethod
     def for_model(cls, embedder: Embedder, params: GroundingParams, config: dict) -> Grounder:
         """The grounder of a saved model, with what its config records of its training answers."""
-        return cls(embedder, params, config.get("relation_labels"), config.get("label_free_answers", ()))
+        return cls(embedder, params, config["relation_labels"], config["label_free_answers"])
 
     def match(
         self,
@@ -216,7 +226,7 @@ class Grounder:
         the episode has (``grounding.actions``): the action on an edge from the person to ``label``'s
         node, from the frame ``attention`` weighs most for it (else the latest), inflected as the
         generated verb; None where the answer keeps its verb."""
-        if not self.params.actions or self.relations is None:
+        if not self.params.actions:
             return None
         words = answer.strip().rstrip(".!?,;: ").split()
         n = len(label.split())
@@ -239,9 +249,9 @@ class Grounder:
         match: Match | None,
         frames: Sequence[Frame] = (),
         attention: LabelAttention | None = None,
-    ) -> tuple[str, ActionMatch | None]:
+    ) -> GroundedAnswer:
         """The answer grounded: its object (:meth:`ground_object`), then its verb on the episode's
-        ``frames`` (:meth:`ground_action`), with the action it was given (None where it kept its verb)."""
-        answer = self.ground_object(answer, match)
-        action = self.ground_action(answer, match.label, frames, attention) if match is not None else None
-        return (action.answer if action is not None else answer), action
+        ``frames`` (:meth:`ground_action`)."""
+        grounded = self.ground_object(answer, match)
+        action = self.ground_action(grounded, match.label, frames, attention) if match is not None else None
+        return GroundedAnswer(answer, action.answer if action is not None else grounded, match, action)

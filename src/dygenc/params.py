@@ -1,7 +1,7 @@
 """Typed view of ``params.yaml``: every knob of the pipeline, validated once and passed down.
 
-``params.yaml`` is the one source of defaults: the dataclasses below give types and meaning only,
-and loading refuses a missing key as firmly as an unknown one, naming it. Overlays (a profile such
+``params.yaml`` is the one source of defaults and describes each knob: the dataclasses below give
+types only, and loading refuses a missing key as firmly as an unknown one, naming it. Overlays (a profile such
 as ``profiles/paper.yaml``, the paper's recipe) and dotted overrides apply on top of it.
 
 Choice fields are checked against registries that live beside their implementations: a section
@@ -31,24 +31,22 @@ PROFILES = Path(__file__).resolve().parent / "profiles"  # the packaged overlays
 
 @dataclass
 class SampleParams:
-    """The embedded STAR-format sample written by `dygenc sample`."""
-
     seed: int
     train_questions: int
     val_questions: int
     test_questions: int
-    novel_questions: int  # each open-vocabulary test split (held-out objects / verbs); 0: none
-    questions_per_type: int  # at most this many questions of each type per episode
+    novel_questions: int
+    questions_per_type: int
 
 
 @dataclass
 class PrepareParams:
-    dataset: str  # star | agqa | episodes
-    splits: dict[str, str]  # output split -> the raw split it is read from
-    val_fraction: float  # where val and train read one raw split: the share of its videos val takes
-    max_graphs: int | None  # questions with more kept graphs are dropped from the capped splits
+    dataset: str
+    splits: dict[str, str]
+    val_fraction: float
+    max_graphs: int | None
     capped_splits: list[str]
-    lap_pe_k: int  # Laplacian eigenvector PE width per node
+    lap_pe_k: int
     episodes_per_shard: int
     seed: int
 
@@ -57,17 +55,14 @@ class PrepareParams:
 
 @dataclass
 class EmbedParams:
-    encoder: str  # sentence-transformers / Hugging Face id or path
-    dtype: str  # float64: vectors do not depend on the batch they were computed in (bit-identical runs)
+    encoder: str
+    dtype: str
     batch_size: int
-    cache_dir: str | None  # (encoder, text) cache; null: $DYGENC_CACHE_DIR or ~/.cache/dygenc
-    rename_words: int  # words of the encoder's vocabulary no split uses, embedded for train.rename_labels
+    cache_dir: str | None
 
 
 @dataclass
 class AlignParams:
-    """Stage 1: the graph path trained alone against the text encoder's answer embeddings."""
-
     enabled: bool
     epochs: int
     batch_size: int
@@ -75,55 +70,44 @@ class AlignParams:
     weight_decay: float
     temperature: float
     seed: int
-    shuffle_buffer: int  # questions shuffled at once (whole episodes with episode_batches)
-    episode_batches: bool  # batches of whole episodes: each graph encoded once for all its questions
-    flip_pe_signs: bool  # random Laplacian-PE signs per graph while training
-    rename_labels: float  # share of training episodes whose objects are renamed to random words (0: the paper)
-    rename_verbs: float  # share of training episodes whose actions are renamed to random verbs (0: the paper)
+    shuffle_buffer: int
+    episode_batches: bool
+    flip_pe_signs: bool
 
 
 @dataclass
 class TrainParams:
-    """Stage 2: the whole model, loss on the answer tokens."""
-
     epochs: int
     batch_size: int
     micro_batch_size: int
-    lr: float  # LoRA and the graph special tokens
-    graph_lr: float  # the graph path (GNN, temporal encoding, Q-Former)
-    projector_lr: float | None  # the projector (null: graph_lr)
+    lr: float
+    graph_lr: float
+    projector_lr: float | None
     weight_decay: float
     betas: list[float]
     warmup_epochs: float
     grad_clip: float
     patience: int
     seed: int
-    shuffle_buffer: int  # questions shuffled at once (whole episodes with episode_batches)
+    shuffle_buffer: int
     episode_batches: bool
     flip_pe_signs: bool
-    rename_labels: float  # share of training episodes whose objects are renamed to random words (0: the paper)
-    rename_verbs: float  # share of training episodes whose actions are renamed to random verbs (0: the paper)
-    val_accuracy_questions: int  # greedy accuracy on the first N validation questions per epoch
+    val_accuracy_questions: int
     val_max_new_tokens: int
-    limit_train_batches: float  # fraction of each epoch to train on (costly variants)
+    limit_train_batches: float
 
 
 @dataclass
 class RuntimeParams:
-    """How and where the stages run; shared by the stages that run the model."""
-
     accelerator: str
     devices: str | int
     num_nodes: int
     strategy: str
-    precision: str  # auto: bf16-mixed where the CPU / GPU supports it
+    precision: str
     num_workers: int
-    max_graphs: int  # longest graph sequence accepted (a longer one is refused, naming the question)
-    attn_implementation: str  # auto: eager on CPU for short prompts, sdpa on GPU and for long prompts
-    gradient_checkpointing: bool  # train: the LLM recomputes its activations in backward
-    merge_lora: bool  # answering / evaluation load the LLM with the LoRA adapter folded into its weights
-    greedy_loop: bool  # greedy decoding by a plain loop over the KV cache (false: Hugging Face generate)
-    draft_answers: bool  # the greedy loop verifies the episode's labels and the choices as drafts (same tokens)
+    max_graphs: int
+    attn_implementation: str
+    gradient_checkpointing: bool
 
     CHOICES: ClassVar[dict[str, str]] = {
         "precision": "dygenc.precision:PRECISIONS",
@@ -141,38 +125,30 @@ class RetrievalParams:
 
 @dataclass
 class GroundingParams:
-    """Generated answers mapped to the nearest node label of their episode (text encoder cosine)."""
-
-    enabled: bool  # false: the answer as generated (the paper)
-    min_similarity: float  # a label at least this similar replaces an answer that names no label of the episode
-    pointer_weight: (
-        float  # the graph path's node attention beside text similarity in choosing the label (0: text alone)
-    )
-    actions: bool  # an answer's verb that no action of the episode has takes the action on its node's edge (false: the object alone)
+    enabled: bool
+    min_similarity: float
+    pointer_weight: float
+    actions: bool
 
 
 @dataclass
 class TranslationParams:
-    """Episodes' unseen labels renamed to training labels before answering, and back in the answer."""
-
-    objects: bool  # a node label no training episode has takes the most similar free training label (false: the paper)
-    actions: bool  # an action no training episode has takes the most similar free training action (false: the paper)
-    context_weight: float  # similarity = cosine + w x the share of what the label is seen with that the training label was (0: the cosine alone)
+    objects: bool
+    actions: bool
+    context_weight: float
 
 
 @dataclass
 class EvaluateParams:
-    splits: list[str]  # the first is reported (test); the others beside it (val, which chose the model)
-    limit_questions: int | None  # evaluate on the first N questions only (costly variants)
+    splits: list[str]
+    limit_questions: int | None
     batch_size: int
     max_new_tokens: int
     shuffle_seed: int
-    compare_retrieval: bool  # also report accuracy with PCST subgraph retrieval
-    text_metrics: bool  # BLEU, METEOR, BERTScore of the generated answers
+    compare_retrieval: bool
+    text_metrics: bool
     bertscore_model: str
-    choice_pointer_weight: (
-        float  # multiple choice: + w x the graph path's node attention on the label a choice names (0: the LLM alone)
-    )
+    choice_pointer_weight: float
 
 
 @dataclass
@@ -191,36 +167,32 @@ class RegistryParams:
 
 @dataclass
 class EndpointParams:
-    """One OpenAI-compatible chat-completions server and the model it serves."""
-
     base_url: str
     model: str
-    api_key_env: str | None  # environment variable holding the API key (null: the server needs none)
+    api_key_env: str | None
 
 
 @dataclass
 class PerceiveParams:
-    """``dygenc perceive``: camera video, frames or captions -> one scene graph per key frame."""
-
-    method: str  # caption_factual | caption_llm | vlm (the paper's methods 1, 2, 3)
-    interval_s: float  # one key frame per interval (0: every frame / caption)
-    keep_changed_only: bool  # write a frame only when its graph differs from the previous one
-    frame_rate: float | None  # frame folders: file names are frame numbers at this rate (null: seconds)
-    image_max_side: int  # key frames are sent as JPEG, shrunk to this many pixels on the longer side
-    vlm: EndpointParams  # captions (caption_*) or triplets (vlm)
-    llm: EndpointParams  # triplets from captions (caption_llm)
-    factual_model: str  # caption_factual: seq2seq id or path
-    structured_output: str  # auto | json_schema | json_object | text
+    method: str
+    interval_s: float
+    keep_changed_only: bool
+    frame_rate: float | None
+    image_max_side: int
+    vlm: EndpointParams
+    llm: EndpointParams
+    factual_model: str
+    structured_output: str
     temperature: float
     max_tokens: int
-    max_triplets: int  # per frame
-    concurrency: int  # requests in flight at once
-    timeout_s: float  # per request
-    retries: int  # further attempts after a timeout, a connection error, 408 / 429 / 5xx
-    backoff_s: float  # first wait between attempts; doubles each time (Retry-After wins)
-    cache_dir: str | None  # answers on disk; default $DYGENC_CACHE_DIR/perception
-    vocabulary: str | None  # mapping to a training vocabulary: a JSON / YAML file or STAR's mapping_annotations
-    min_similarity: float  # nearest-neighbour mapping through embed.encoder below this keeps the label
+    max_triplets: int
+    concurrency: int
+    timeout_s: float
+    retries: int
+    backoff_s: float
+    cache_dir: str | None
+    vocabulary: str | None
+    min_similarity: float
 
     CHOICES: ClassVar[dict[str, str]] = {
         "method": "dygenc.perception.methods:METHODS",

@@ -14,7 +14,6 @@ question of the episode's ``qa`` is answered. Output: one record per question wi
 from __future__ import annotations
 
 import dataclasses
-import json
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -36,50 +35,6 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 UI = "http://127.0.0.1:5000"  # where `mlflow ui` listens by default
 
 
-def _records(model_input: Any) -> list[dict]:
-    """Accepts a DataFrame, a dict or a list of dicts (what serving and callers send). A DataFrame
-    fills the fields a record lacks with NaN: those count as absent."""
-    if hasattr(model_input, "to_dict"):
-        import pandas as pd
-
-        rows = model_input.to_dict(orient="records")
-        return [{k: v for k, v in row.items() if not (pd.api.types.is_scalar(v) and pd.isna(v))} for row in rows]
-    if isinstance(model_input, dict):
-        return [model_input]
-    if isinstance(model_input, list):
-        return list(model_input)
-    raise DataError(f"expected episode records, got {type(model_input).__name__}")
-
-
-def answer_records(answerer, model_input: Any, retrieval: bool | None = None, explain: bool = False) -> list[dict]:
-    """Answers every record; bad records raise :class:`DataError` naming the record and the problem.
-    A record's own ``explain`` (true / false) overrides the call's."""
-    out = []
-    for i, record in enumerate(_records(model_input)):
-        if not isinstance(record, dict):
-            raise DataError(f"record {i}: expected an object with 'episode' (and optionally 'question')")
-        episode = record.get("episode")
-        if isinstance(episode, str):
-            try:
-                episode = json.loads(episode)
-            except json.JSONDecodeError as err:
-                raise DataError(f"record {i}: 'episode' is not valid JSON ({err.msg})") from None
-        if episode is None:
-            raise DataError(f"record {i}: missing field 'episode'")
-        question = record.get("question")
-        if question is not None and not isinstance(question, str):
-            raise DataError(f"record {i}: field 'question' must be a string, got {json.dumps(question, default=repr)}")
-        explained = record.get("explain", explain)
-        if not isinstance(explained, bool):
-            raise DataError(
-                f"record {i}: field 'explain' must be true or false, got {json.dumps(explained, default=repr)}"
-            )
-        out += answerer.answer(
-            episode, [question] if question else None, where=f"record {i}", retrieval=retrieval, explain=explained
-        )
-    return out
-
-
 class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
     """Episode + question -> answer, embedding labels never seen in training on the fly.
 
@@ -94,28 +49,17 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
 
     @staticmethod
     def _load(context):
-        from dygenc.inference import Answerer, AnswerSettings
-        from dygenc.params import GroundingParams, RetrievalParams, TranslationParams
+        from dygenc.answering import Answerer, AnswerSettings
+        from dygenc.model.checkpoint import read_config
 
-        settings = load_json(context.artifacts["answering"])
-        settings["retrieval"] = RetrievalParams(**settings["retrieval"])
-        # a version registered before these settings decodes as then
-        for key in ("merge_lora", "greedy_loop", "draft_answers"):
-            settings.setdefault(key, False)
-        # a model registered before grounding existed answers as it was evaluated: ungrounded;
-        # one registered before the graph path's pointer grounds by text alone, its objects only
-        grounding = {
-            "pointer_weight": 0.0,
-            "actions": False,
-            **settings.get("grounding", {"enabled": False, "min_similarity": 1.0}),
-        }
-        settings["grounding"] = GroundingParams(**grounding)
-        # one registered before translation asks in the episode's own labels
-        no_translation = {"objects": False, "actions": False, "context_weight": 0.0}
-        settings["translation"] = TranslationParams(**settings.get("translation", no_translation))
-        return Answerer(context.artifacts["model"], AnswerSettings(**settings))
+        model_dir = context.artifacts["model"]
+        read_config(model_dir)  # a model of another format is refused first, naming it
+        settings = AnswerSettings.from_json(load_json(context.artifacts["answering"]), "the registered answering.json")
+        return Answerer(model_dir, settings)
 
     def predict(self, context, model_input: Any, params: dict | None = None) -> list[dict]:
+        from dygenc.answering import answer_records
+
         params = params or {}
         try:
             return self._torch_thread.submit(
@@ -127,7 +71,7 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
 
 def _pyfunc_spec(model_dir: str | Path, settings, tmp: str) -> dict:
     """The arguments of ``mlflow.pyfunc.log_model`` / ``save_model`` for a trained model folder that
-    answers with ``settings`` (an :class:`~dygenc.inference.AnswerSettings`)."""
+    answers with ``settings`` (an :class:`~dygenc.answering.AnswerSettings`)."""
     answering = Path(tmp) / "answering.json"
     write_json(answering, dataclasses.asdict(settings))
     # Episodes are nested and vary in shape: no input schema, only the call's parameters.
@@ -148,7 +92,7 @@ def _pyfunc_spec(model_dir: str | Path, settings, tmp: str) -> dict:
 def log_pyfunc(model_dir: str | Path, run_id: str, params: Params) -> str:
     """Logs the trained model to the run as an MLflow pyfunc model, with the settings it answers
     with (those of the evaluation); returns its model URI."""
-    from dygenc.inference import AnswerSettings
+    from dygenc.answering import AnswerSettings
 
     mlflow.set_tracking_uri(tracking_uri(params.mlflow))
     with tempfile.TemporaryDirectory() as tmp, mlflow.start_run(run_id=run_id):
@@ -169,7 +113,7 @@ def load_registered(uri: str, params: Params) -> Predictor:
     """A model to ``predict`` with: a saved model folder, or any MLflow model URI
     (``models:/dygenc@champion``, ``models:/dygenc/3``, ``runs:/<id>/dygenc``)."""
     if Path(uri).is_dir():
-        from dygenc.inference import Answerer, AnswerSettings
+        from dygenc.answering import Answerer, AnswerSettings, answer_records
 
         answerer = Answerer(uri, AnswerSettings.from_params(params))
         return Predictor(lambda data, retrieval, explain: answer_records(answerer, data, retrieval, explain))

@@ -3,8 +3,7 @@
 Node and edge prizes come from the cosine similarity between the question's text embedding and the
 label embeddings (the same text encoder); PyG's ``retrieval_via_pcst`` solves the PCST with
 ``pcst_fast``. The kept subgraph is re-encoded (Laplacian PE) and replaces the graph
-(``retrieval.*``), or, over the union of an episode's graphs, is textualized beside the soft tokens
-(``model.subgraph_text``, G-Retriever's hybrid of soft and textual graph).
+(``retrieval.*``).
 """
 
 from __future__ import annotations
@@ -17,7 +16,6 @@ import torch
 from dygenc.data.embeddings import LabelTable, laplacian_pe
 from dygenc.data.graphs import Frame, Graph
 from dygenc.data.shards import QuestionSample
-from dygenc.model.config import SubgraphTextConfig
 from dygenc.params import RetrievalParams
 
 
@@ -42,9 +40,7 @@ class RetrievalStats:
         }
 
 
-def retrieve_subgraph(
-    graph: Graph, question: torch.Tensor, table: LabelTable, params: RetrievalParams | SubgraphTextConfig
-) -> Graph:
+def retrieve_subgraph(graph: Graph, question: torch.Tensor, table: LabelTable, params: RetrievalParams) -> Graph:
     """The PCST subgraph of one graph for a question embedding [D] (graphs without edges are kept)."""
     import pandas as pd
     from torch_geometric.data import Data
@@ -96,24 +92,3 @@ def retrieve(sample: QuestionSample, table: LabelTable, params: RetrievalParams,
         frames.append(Frame(frame.frame_id, frame.t, sub))
         pes.append(laplacian_pe(sub, k))
     return replace(sample, frames=frames, lap_pe=pes)
-
-
-def episode_graph(frames: list[Frame]) -> Graph:
-    """The union of a graph sequence: each distinct label once, each distinct (subject, relation,
-    object) once (times dropped: the soft tokens carry them)."""
-    nodes = list(dict.fromkeys(label for f in frames for label in f.graph.nodes))
-    position = {label: i for i, label in enumerate(nodes)}
-    edges = dict.fromkeys(
-        (position[f.graph.nodes[s]], position[f.graph.nodes[t]], label) for f in frames for s, t, label in f.graph.edges
-    )
-    return Graph(nodes=tuple(nodes), edges=tuple(edges))
-
-
-def subgraph_text(sample: QuestionSample, table: LabelTable, params: SubgraphTextConfig) -> str:
-    """The question's PCST subgraph of its whole episode in a few dozen tokens: its triplets
-    ``subject relation object`` and its nodes without a kept edge, joined by "; "."""
-    question = table.vectors[table.index[sample.question.question]]
-    sub = retrieve_subgraph(episode_graph(sample.frames), question, table, params)
-    linked = {i for s, t, _ in sub.edges for i in (s, t)}
-    parts = [f"{sub.nodes[s]} {label} {sub.nodes[t]}" for s, t, label in sub.edges]
-    return "; ".join(parts + [n for i, n in enumerate(sub.nodes) if i not in linked])

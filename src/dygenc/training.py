@@ -11,6 +11,8 @@ best checkpoint, a stage-1 output and an exported model hold the same names.
 from __future__ import annotations
 
 import math
+from collections import defaultdict
+from collections.abc import Iterable
 
 import lightning as L
 import torch
@@ -109,6 +111,18 @@ class GraphAlignmentModule(L.LightningModule):
     def weights(self) -> dict[str, Tensor]:
         """The stage-1 output: ``graph_path.*`` (as :class:`DyGEnc` names them) and ``head.*``."""
         return {k: v.detach().contiguous() for k, v in self.state_dict().items()}
+
+    @torch.no_grad()
+    def accuracy_by_type(self, batches: Iterable[Batch]) -> dict[str, float]:
+        """Multiple-choice accuracy over ``batches`` (a whole split), per question type."""
+        self.eval()
+        hits: dict[str, list[bool]] = defaultdict(list)
+        for batch in batches:
+            picked = choice_logits(self.scores(batch), batch).argmax(1).tolist()
+            for record, choice, target in zip(batch.records, picked, batch.choice_target.tolist()):
+                if target >= 0:
+                    hits[record["type"] or "all"].append(choice == target)
+        return {name: sum(h) / len(h) for name, h in sorted(hits.items())}
 
 
 class DyGEncModule(L.LightningModule):

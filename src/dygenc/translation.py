@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -30,11 +31,66 @@ from dataclasses import dataclass
 import numpy as np
 
 from dygenc.data.embeddings import Embedder
-from dygenc.data.graphs import Frame, episode_labels, label_contexts, normalize_answer, verb_lemmas
-from dygenc.data.renaming import rename_sample, rename_text
+from dygenc.data.graphs import (
+    EDGE_LABEL_SEPARATOR,
+    Frame,
+    Graph,
+    episode_labels,
+    inflect_like,
+    label_contexts,
+    normalize_answer,
+    verb_forms,
+    verb_lemmas,
+)
 from dygenc.data.shards import QuestionSample
-from dygenc.grounding import ActionMatch, Grounder, LabelAttention, Match, with_verb
+from dygenc.grounding import GroundedAnswer, Grounder, LabelAttention, Match, with_verb
 from dygenc.params import TranslationParams
+
+
+def rename_text(text: str, mapping: dict[str, str]) -> str:
+    """``text`` with every label of ``mapping`` (whole words, any case) replaced, a capital initial kept."""
+    if not mapping or not text:
+        return text
+    lower = {k.lower(): v for k, v in mapping.items()}
+    pattern = re.compile(
+        r"\b(" + "|".join(re.escape(k) for k in sorted(lower, key=len, reverse=True)) + r")\b", re.IGNORECASE
+    )
+
+    def swap(match: re.Match) -> str:
+        new = lower[match.group(0).lower()]
+        return new[0].upper() + new[1:] if match.group(0)[0].isupper() else new
+
+    return pattern.sub(swap, text)
+
+
+def rename_sample(sample: QuestionSample, objects: dict[str, str], actions: dict[str, str]) -> QuestionSample:
+    """One question with its node labels (``objects``) and actions (``actions``) renamed in its
+    graphs, question, answer and choices (times and structure unchanged, so its Laplacian PE stays
+    valid). A renamed action's new label replaces the old one whole on the edges (*set down* →
+    *put*); in the texts every form of the old verb takes the new verb's form of the same
+    inflection (as grounding inflects: the past where a form is ambiguous)."""
+    words = dict(objects)
+    for old, new in actions.items():
+        words.update({form: inflect_like(new, form) for form in verb_forms(old.split()[0])})
+
+    def graph(g: Graph) -> Graph:
+        if not actions:
+            return Graph(tuple(objects.get(n, n) for n in g.nodes), g.edges)
+        edges = tuple(
+            (s, d, EDGE_LABEL_SEPARATOR.join(actions.get(p, p) for p in label.split(EDGE_LABEL_SEPARATOR)))
+            for s, d, label in g.edges
+        )
+        return Graph(tuple(objects.get(n, n) for n in g.nodes), edges)
+
+    q = sample.question
+    question = dataclasses.replace(
+        q,
+        question=rename_text(q.question, words),
+        answer=rename_text(q.answer, words) if q.answer else q.answer,
+        choices=[rename_text(c, words) for c in q.choices],
+    )
+    frames = [Frame(f.frame_id, f.t, graph(f.graph)) for f in sample.frames]
+    return dataclasses.replace(sample, frames=frames, question=question)
 
 
 def pair_greedily(similarity: np.ndarray) -> list[tuple[int, int]]:
@@ -63,7 +119,7 @@ class Translation:
 
     def apply(self, sample: QuestionSample) -> QuestionSample:
         """The question in training labels: graphs, question, answer and choices."""
-        return rename_sample(sample, self.objects, self.actions, whole_labels=True) if self else sample
+        return rename_sample(sample, self.objects, self.actions) if self else sample
 
     def label(self, label: str | None) -> str | None:
         """The episode's own label of a training label the translation put in its place."""
@@ -98,16 +154,19 @@ class Translation:
         match: Match | None,
         frames: Sequence[Frame],
         attention: LabelAttention | None = None,
-    ) -> tuple[str, str, Match | None, ActionMatch | None]:
+    ) -> GroundedAnswer:
         """An answer to the translated question (``answer``, its ``match`` and the ``frames`` in
-        training labels) grounded (:meth:`Grounder.ground`) and told in the episode's own labels:
-        (as generated, as grounded, the label it names, the action its verb was given)."""
+        training labels) grounded (:meth:`Grounder.ground`) and told in the episode's own labels."""
         label = match.label if match else None
-        grounded, action = grounder.ground(answer, match, frames, attention)
-        grounded = self.restore(grounded, label)
-        named = dataclasses.replace(match, label=self.label(label)) if match else None
-        acted = dataclasses.replace(action, action=self.action(action.action), answer=grounded) if action else None
-        return self.restore(answer, label), grounded, named, acted
+        found = grounder.ground(answer, match, frames, attention)
+        grounded = self.restore(found.grounded, label)
+        action = found.action
+        return GroundedAnswer(
+            generated=self.restore(answer, label),
+            grounded=grounded,
+            node=dataclasses.replace(match, label=self.label(label)) if match else None,
+            action=dataclasses.replace(action, action=self.action(action.action), answer=grounded) if action else None,
+        )
 
 
 NO_TRANSLATION = Translation({}, {})
@@ -120,29 +179,22 @@ class Translator:
         self,
         embedder: Embedder,
         params: TranslationParams,
-        objects: dict[str, Sequence[str]] | None,
-        actions: dict[str, Sequence[str]] | None,
-        relations: Iterable[str] | None,
+        objects: dict[str, Sequence[str]],
+        actions: dict[str, Sequence[str]],
+        relations: Iterable[str],
     ) -> None:
         """``objects``, ``actions``: the model's training node labels and actions, each with what
         it was seen with (:func:`~dygenc.data.graphs.label_contexts`; its config's
-        ``object_contexts``, ``action_contexts``), ``relations`` its training relations; a model
-        saved before they were recorded is not translated."""
+        ``object_contexts``, ``action_contexts``), ``relations`` its training relations."""
         self.embedder = embedder
         self.params = params
-        self.relations = frozenset(relations or ())
+        self.relations = frozenset(relations)
         self.objects = Vocabulary(objects if params.objects else None)
-        self.actions = Vocabulary(actions if params.actions and relations is not None else None)
+        self.actions = Vocabulary(actions if params.actions else None)
 
     @classmethod
     def for_model(cls, embedder: Embedder, params: TranslationParams, config: dict) -> Translator:
-        return cls(
-            embedder,
-            params,
-            config.get("object_contexts"),
-            config.get("action_contexts"),
-            config.get("relation_labels"),
-        )
+        return cls(embedder, params, config["object_contexts"], config["action_contexts"], config["relation_labels"])
 
     def __bool__(self) -> bool:
         return bool(self.objects or self.actions)

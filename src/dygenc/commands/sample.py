@@ -27,7 +27,7 @@ def split_sizes(cfg: SampleParams, fmt: str) -> dict[str, int]:
     carved out of train by ``prepare``)."""
     if fmt == "agqa":
         return {"train": cfg.train_questions, "test": cfg.test_questions}
-    from dygenc.data.sample import NOVEL_SPLITS
+    from dygenc.sample.star import NOVEL_SPLITS
 
     sizes = {"train": cfg.train_questions, "val": cfg.val_questions, "test": cfg.test_questions}
     return sizes | {split: cfg.novel_questions for split in NOVEL_SPLITS if cfg.novel_questions}
@@ -46,11 +46,11 @@ def main(args: argparse.Namespace, params: Params) -> None:
                 )
             sizes[split] = value
     if args.format == "agqa":
-        from dygenc.data.agqa_sample import write_agqa_sample
+        from dygenc.sample.agqa import write_agqa_sample
 
         written = write_agqa_sample(args.dir, cfg.seed, sizes)
     else:
-        from dygenc.data.sample import write_sample
+        from dygenc.sample.star import write_sample
 
         written = write_sample(args.dir, cfg.seed, sizes, cfg.questions_per_type)
     print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in written.items())} to {args.dir}")

@@ -3,14 +3,13 @@ the token layouts of the prompts, and what losses and metrics compare against.
 
 The model receives tensors only. Its graph part encodes each *distinct* graph of a batch once
 (questions of one episode share their graphs), and every question gathers its own sequence from
-them; its LLM part fills the soft-token slots that the collator laid out in the prompts.
+them; its LLM part fills the soft-token slots that the prompt layouts leave.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -18,15 +17,10 @@ from torch import Tensor
 
 from dygenc.data.embeddings import LabelTable
 from dygenc.data.graphs import episode_labels, textualize
-from dygenc.data.prompts import AnswerDrafts, Continuations, EncodedPrompt, PromptBuilder, TokenBatch
+from dygenc.data.prompts import AnswerDrafts, Continuations, PromptInput, PromptLayouts, TokenBatch
 from dygenc.data.shards import QuestionSample
 from dygenc.errors import DataError
 from dygenc.model.config import ModelConfig
-from dygenc.retrieval import subgraph_text
-
-if TYPE_CHECKING:
-    from dygenc.data.embeddings import Embedder
-    from dygenc.data.renaming import LabelRenamer
 
 
 @dataclass
@@ -54,8 +48,8 @@ class GraphBatch:
 @dataclass
 class Batch:
     """B questions. ``graphs`` is absent for the variants without graph encoder; the token layouts
-    are those the collator was asked for; ``records`` (ids, type, answer, choices, token counts) are
-    for metrics and predictions files, never read by the model."""
+    are those the collator was asked for; ``records`` (ids, type, answer, choices) are for metrics,
+    never read by the model."""
 
     question_emb: Tensor  # [B, D] text embedding of each question
     candidate_emb: Tensor  # [C, D] the batch's distinct answers and choices
@@ -82,7 +76,7 @@ class Batch:
 
 def slot_labels(samples: Sequence[QuestionSample]) -> list[tuple[int, str]]:
     """(question, node label) of each row of the collated :attr:`GraphBatch.slot_nodes`: question by
-    question, frame by frame, node by node, as :class:`Collator` lays them out."""
+    question, frame by frame, node by node, as :func:`graph_batch` lays them out."""
     return [(b, label) for b, s in enumerate(samples) for f in s.frames for label in f.graph.nodes]
 
 
@@ -91,210 +85,169 @@ def sequence_text(sample: QuestionSample) -> str:
     return "\n".join(textualize(f.graph, int(f.t) if float(f.t).is_integer() else f.t) for f in sample.frames)
 
 
+def batch_texts(samples: Sequence[QuestionSample]) -> list[str]:
+    """Every string a collated batch of ``samples`` looks up: node and edge labels, questions,
+    answers and choices."""
+    texts = [label for s in samples for f in s.frames for label in f.graph.nodes]
+    texts += [label for s in samples for f in s.frames for *_, label in f.graph.edges]
+    texts += [t for s in samples for t in (s.question.question, s.question.answer, *s.question.choices) if t]
+    return list(dict.fromkeys(texts))
+
+
+def _graph_key(sample: QuestionSample, i: int) -> tuple:
+    frame = sample.frames[i]
+    return sample.episode_id, frame.frame_id, frame.graph
+
+
+def flip_pe_signs(samples: Sequence[QuestionSample]) -> list[QuestionSample]:
+    """Training augmentation: each distinct graph's Laplacian eigenvectors times random signs, which
+    are arbitrary (Dwivedi et al.); the questions that share a graph share its signs. Drawn from
+    numpy's generator (Lightning seeds it), graph by graph in the batch's order."""
+    signs: dict[tuple, np.ndarray] = {}
+    out = []
+    for sample in samples:
+        flipped = []
+        for i, pe in enumerate(sample.lap_pe):
+            key = _graph_key(sample, i)
+            if key not in signs:
+                signs[key] = np.random.choice((-1.0, 1.0), pe.shape[1]).astype(np.float32)
+            flipped.append(pe * signs[key])
+        out.append(replace(sample, lap_pe=flipped))
+    return out
+
+
+def graph_batch(samples: Sequence[QuestionSample], table: LabelTable) -> GraphBatch:
+    """Each distinct graph of the batch once (an episode's questions share their key frames), the
+    Laplacian PE of its first question, and every question's sequence of them."""
+    graph_of: dict[tuple, int] = {}
+    first_node: list[int] = []  # of each distinct graph
+    slot_nodes, slot_index = [], []
+    node_labels, edge_labels, pes, edges, node_graph = [], [], [], [], []
+    m = max(len(s.frames) for s in samples)
+    sequence = torch.full((len(samples), m), -1, dtype=torch.long)
+    t_norm = torch.zeros((len(samples), m), dtype=torch.float32)
+    offset = 0
+    for b, sample in enumerate(samples):
+        for slot, (frame, pe, t) in enumerate(zip(sample.frames, sample.lap_pe, sample.t_norm)):
+            key = _graph_key(sample, slot)
+            graph = frame.graph
+            if key not in graph_of:
+                graph_of[key] = len(graph_of)
+                first_node.append(offset)
+                node_labels += graph.nodes
+                node_graph += [graph_of[key]] * len(graph.nodes)
+                pes.append(pe)
+                edge_labels += [label for _, _, label in graph.edges]
+                edges += [(s + offset, d + offset) for s, d, _ in graph.edges]
+                offset += len(graph.nodes)
+            sequence[b, slot] = graph_of[key]
+            t_norm[b, slot] = t
+            start = first_node[graph_of[key]]
+            slot_nodes += range(start, start + len(graph.nodes))
+            slot_index += [b * m + slot] * len(graph.nodes)
+    pe = torch.from_numpy(np.concatenate(pes))
+    return GraphBatch(
+        x=torch.cat([_vectors(table, node_labels, samples), pe], dim=1),
+        edge_index=torch.tensor(edges, dtype=torch.long).reshape(-1, 2).t().contiguous(),
+        edge_attr=torch.cat([_vectors(table, edge_labels, samples), torch.zeros(len(edge_labels), pe.shape[1])], dim=1),
+        node_graph=torch.tensor(node_graph, dtype=torch.long),
+        sequence=sequence,
+        t_norm=t_norm,
+        slot_nodes=torch.tensor(slot_nodes, dtype=torch.long),
+        slot_index=torch.tensor(slot_index, dtype=torch.long),
+        num_graphs=len(graph_of),
+    )
+
+
+def _vectors(table: LabelTable, texts: list[str], samples: Sequence[QuestionSample]) -> Tensor:
+    """[len(texts), D] the texts' rows of the table; a text it lacks names the batch's episodes."""
+    try:
+        return table.vectors[table.rows(texts)].reshape(len(texts), table.dim)
+    except KeyError as err:
+        episodes = ", ".join(dict.fromkeys(s.episode_id for s in samples))
+        raise DataError(f"episode {episodes}: {err.args[0]}; re-run `dygenc embed`") from None
+
+
 class Collator:
-    """QuestionSamples -> :class:`Batch`, looking every label up in the embedding table.
+    """QuestionSamples -> :class:`Batch`, looking every string up in the embedding ``table``.
 
     ``model`` decides the graph part (graphs to encode, graphs as text, or none) and the number of
-    soft tokens; ``prompts`` (absent for stage 1, which trains the graph path alone) builds the token
-    ``layouts`` asked for: ``answer``, ``prompt``, ``choices``, and ``drafts`` (the episode's labels
-    and the question's choices as decoding drafts, with ``draft_phrases``: the phrases the trained
-    model's answers put before a label). ``count_text_tokens`` adds each
-    question's full-text token count to its record (compression), which costs a tokenization of
-    ~1,000 tokens a question. With ``model.subgraph_text`` each question's PCST subgraph of its episode
-    follows its soft tokens as text (its tokens count as graph tokens). ``flip_pe_signs`` (training) flips each graph's Laplacian eigenvectors
-    by random signs, which are arbitrary (Dwivedi et al.). ``rename`` (training) renames the objects
-    (and actions) of some episodes to random words first; strings the table lacks (the renamed
-    questions, answers, choices and edge labels) are then embedded through ``embedder``. Sequences longer than ``max_graphs`` are
-    refused here, naming the question, rather than running out of memory later.
+    soft tokens; ``layouts`` (absent for stage 1, which trains the graph path alone) builds the token
+    layouts; ``flip_pe_signs`` (training) applies :func:`flip_pe_signs`. Sequences longer than
+    ``max_graphs`` are refused here, naming the question, rather than running out of memory later.
     """
-
-    LAYOUTS = ("answer", "prompt", "choices", "drafts")
-
-    @staticmethod
-    def answering_layouts(drafts: bool, choices: bool = False) -> tuple[str, ...]:
-        """The layouts of greedy answering: the prompt, with the choices to score and the drafts to
-        verify when asked for."""
-        return ("prompt",) + (("choices",) if choices else ()) + (("drafts",) if drafts else ())
 
     def __init__(
         self,
         table: LabelTable,
         model: ModelConfig,
         max_graphs: int,
-        prompts: PromptBuilder | None = None,
-        layouts: tuple[str, ...] = (),
-        count_text_tokens: bool = False,
+        layouts: PromptLayouts | None = None,
         flip_pe_signs: bool = False,
-        rename: LabelRenamer | None = None,
-        embedder: Embedder | None = None,
-        draft_phrases: Sequence[str] = (),
     ) -> None:
-        unknown = set(layouts) - set(self.LAYOUTS)
-        if unknown or (layouts and prompts is None):
-            raise ValueError(f"layouts {sorted(unknown) or layouts} need a PromptBuilder and one of {self.LAYOUTS}")
-        if {"choices", "drafts"} & set(layouts) and "prompt" not in layouts:
-            raise ValueError("the choices and drafts layouts continue the prompt layout: ask for it too")
         self.table = table
-        self.draft_phrases = list(draft_phrases)
         self.model = model
         self.max_graphs = max_graphs
-        self.prompts = prompts
         self.layouts = layouts
-        self.count_text_tokens = count_text_tokens
         self.flip_pe_signs = flip_pe_signs
-        self.rename = rename
-        self.embedder = embedder
 
     def __call__(self, samples: list[QuestionSample]) -> Batch:
-        if self.rename is not None:
-            samples = self.rename(samples)
         for sample in samples:
             if len(sample.frames) > self.max_graphs:
                 raise DataError(
                     f"episode {sample.episode_id} question {sample.question.question_id} has "
                     f"{len(sample.frames)} graphs, more than runtime.max_graphs={self.max_graphs}"
                 )
-        notes = (
-            [subgraph_text(s, self.table, self.model.subgraph_text) for s in samples]
-            if self.prompts is not None and self.model.subgraph_text.enabled and self.model.uses_graph_encoder
-            else [None] * len(samples)
-        )
+        if self.flip_pe_signs:
+            samples = flip_pe_signs(samples)
         questions = [s.question for s in samples]
         candidates = list(dict.fromkeys(text for q in questions for text in [q.answer, *q.choices] if text))
         position = {text: i for i, text in enumerate(candidates)}
         rows = [[position[c] for c in q.choices] or list(range(len(candidates))) for q in questions]
-        width = max(1, max(len(r) for r in rows))
-        choice_index = torch.full((len(samples), width), -1, dtype=torch.long)
+        choice_index = torch.full((len(samples), max(1, max(len(r) for r in rows))), -1, dtype=torch.long)
         for b, r in enumerate(rows):
             choice_index[b, : len(r)] = torch.tensor(r, dtype=torch.long)
         answer_index = [position.get(q.answer, -1) for q in questions]
-        batch = Batch(
-            question_emb=self._vectors([q.question for q in questions], samples[0]),
-            candidate_emb=self._vectors(candidates, samples[0]),
+        layouts = self.layouts(self.prompt_inputs(samples)) if self.layouts is not None else {}
+        return Batch(
+            question_emb=_vectors(self.table, [q.question for q in questions], samples),
+            candidate_emb=_vectors(self.table, candidates, samples),
             answer_index=torch.tensor(answer_index, dtype=torch.long),
             choice_index=choice_index,
             choice_target=torch.tensor(
                 [r.index(a) if a in r else -1 for r, a in zip(rows, answer_index)], dtype=torch.long
             ),
-            graphs=self._graphs(samples) if self.model.uses_graph_encoder else None,
-            records=[self._record(s, note) for s, note in zip(samples, notes)],
-        )
-        if self.layouts:
-            self._lay_out(batch, samples, notes)
-        return batch
-
-    # -- the graph part -------------------------------------------------------------------------------
-    def _graphs(self, samples: list[QuestionSample]) -> GraphBatch:
-        """Each distinct graph of the batch once (an episode's questions share their key frames)."""
-        graph_of: dict[tuple, int] = {}
-        first_node: list[int] = []  # of each distinct graph
-        slot_nodes, slot_index = [], []
-        node_rows, edge_labels, pes, edges, node_graph = [], [], [], [], []
-        m = max(len(s.frames) for s in samples)
-        sequence = torch.full((len(samples), m), -1, dtype=torch.long)
-        t_norm = torch.zeros((len(samples), m), dtype=torch.float32)
-        offset = 0
-        for b, sample in enumerate(samples):
-            for slot, (frame, pe, t) in enumerate(zip(sample.frames, sample.lap_pe, sample.t_norm)):
-                key = (sample.episode_id, frame.frame_id, frame.graph)
-                graph = frame.graph
-                if key not in graph_of:
-                    graph_of[key] = len(graph_of)
-                    first_node.append(offset)
-                    node_rows += self._rows(graph.nodes, sample)
-                    node_graph += [graph_of[key]] * len(graph.nodes)
-                    if self.flip_pe_signs:
-                        pe = pe * np.random.choice((-1.0, 1.0), pe.shape[1]).astype(np.float32)
-                    pes.append(pe)
-                    edge_labels += [label for _, _, label in graph.edges]
-                    edges += [(s + offset, d + offset) for s, d, _ in graph.edges]
-                    offset += len(graph.nodes)
-                sequence[b, slot] = graph_of[key]
-                t_norm[b, slot] = t
-                start = first_node[graph_of[key]]
-                slot_nodes += range(start, start + len(graph.nodes))
-                slot_index += [b * m + slot] * len(graph.nodes)
-        vectors = self.table.vectors
-        pe = torch.from_numpy(np.concatenate(pes))
-        return GraphBatch(
-            x=torch.cat([vectors[node_rows], pe], dim=1),
-            edge_index=torch.tensor(edges, dtype=torch.long).reshape(-1, 2).t().contiguous(),
-            edge_attr=torch.cat(
-                [self._vectors(edge_labels, samples[0]), torch.zeros(len(edge_labels), pe.shape[1])], dim=1
-            ),
-            node_graph=torch.tensor(node_graph, dtype=torch.long),
-            sequence=sequence,
-            t_norm=t_norm,
-            slot_nodes=torch.tensor(slot_nodes, dtype=torch.long),
-            slot_index=torch.tensor(slot_index, dtype=torch.long),
-            num_graphs=len(graph_of),
+            graphs=graph_batch(samples, self.table) if self.model.uses_graph_encoder else None,
+            records=[record(s) for s in samples],
+            **layouts,
         )
 
-    # -- the prompts ----------------------------------------------------------------------------------
-    def _encoded(self, sample: QuestionSample, answer: str | None, note: str | None) -> EncodedPrompt:
-        cfg, q = self.model, sample.question
-        question = f"{q.question} Choices: {'; '.join(q.choices)}." if cfg.prompt_choices and q.choices else q.question
-        return self.prompts.encode(
-            question,
-            num_soft_tokens=cfg.soft_tokens_per_question(len(sample.frames)),
-            graph_text=sequence_text(sample) if cfg.graph_text_in_prompt else note,
-            answer=answer,
-        )
-
-    def _lay_out(self, batch: Batch, samples: list[QuestionSample], notes: list[str | None]) -> None:
-        n_soft = max(self.model.soft_tokens_per_question(len(s.frames)) for s in samples)
-        everyone = list(range(len(samples)))
-        if "answer" in self.layouts:
-            prompts = [self._encoded(s, s.question.answer or "", n) for s, n in zip(samples, notes)]
-            batch.answer_tokens = self.prompts.layout(prompts, everyone, n_soft, left_pad=False)
-        if "prompt" in self.layouts:
-            prompts = [self._encoded(s, None, n) for s, n in zip(samples, notes)]
-            batch.prompt_tokens = self.prompts.layout(prompts, everyone, n_soft, left_pad=True)
-        if "choices" in self.layouts:
-            choices = [(b, choice) for b, s in enumerate(samples) for choice in s.question.choices]
-            if choices:
-                owners, texts = zip(*choices)
-                batch.choice_tokens = self.prompts.continuations(list(texts), list(owners))
-        if "drafts" in self.layouts:
-            batch.answer_drafts = [
-                self.prompts.drafts([*episode_labels(s.frames), *s.question.choices], self.draft_phrases)
-                for s in samples
-            ]
-
-    def _record(self, sample: QuestionSample, note: str | None) -> dict:
-        q = sample.question
-        record = {
-            "question_id": q.question_id,
-            "episode_id": sample.episode_id,
-            "position": sample.position,
-            "type": q.type,
-            "question": q.question,
-            "answer": q.answer,
-            "choices": q.choices,
-            "categories": q.categories,
-        }
-        if self.count_text_tokens and self.prompts is not None:
-            full = self.prompts.count_tokens(sequence_text(sample))
-            soft = self.model.soft_tokens_per_question(len(sample.frames))
-            # the soft part counts <graph> and </graph> too, and the subgraph text with its " (" and ")"
-            note_tokens = self.prompts.count_tokens(f" ({note})") if note else 0
-            record["graph_tokens"] = (
-                soft + 2 + note_tokens if soft else (full if self.model.graph_text_in_prompt else 0)
+    def prompt_inputs(self, samples: list[QuestionSample]) -> list[PromptInput]:
+        """What each question's prompts are built from: its texts, the labels its answer may copy,
+        its soft tokens or (the text baselines) its graphs as text."""
+        return [
+            PromptInput(
+                question=s.question.question,
+                answer=s.question.answer,
+                choices=s.question.choices,
+                copyable=[*episode_labels(s.frames), *s.question.choices],
+                soft_tokens=self.model.soft_tokens_per_question(len(s.frames)),
+                graph_text=sequence_text(s) if self.model.graph_text_in_prompt else None,
             )
-            record["subgraph_text_tokens"] = note_tokens
-            record["full_text_tokens"] = full
-        return record
+            for s in samples
+        ]
 
-    def _rows(self, texts, sample: QuestionSample) -> list[int]:
-        try:
-            return self.table.rows(texts)
-        except KeyError as err:
-            raise DataError(f"episode {sample.episode_id}: {err.args[0]}; re-run `dygenc embed`") from None
 
-    def _vectors(self, texts: list[str], sample: QuestionSample) -> Tensor:
-        missing = [t for t in dict.fromkeys(texts) if t not in self.table.index] if self.embedder else []
-        if not missing:
-            return self.table.vectors[self._rows(texts, sample)].reshape(len(texts), self.table.dim)
-        extra = dict(zip(missing, torch.from_numpy(self.embedder.embed(missing))))
-        rows = [self.table.vectors[self.table.index[t]] if t in self.table.index else extra[t] for t in texts]
-        return torch.stack(rows).reshape(len(texts), self.table.dim)
+def record(sample: QuestionSample) -> dict:
+    """What metrics and prediction files know of a question."""
+    q = sample.question
+    return {
+        "question_id": q.question_id,
+        "episode_id": sample.episode_id,
+        "position": sample.position,
+        "type": q.type,
+        "question": q.question,
+        "answer": q.answer,
+        "choices": q.choices,
+        "categories": q.categories,
+    }

@@ -152,17 +152,9 @@ class Embedder:
 
 
 class LabelTable:
-    """Strings and their vectors, as one matrix: ``index[text]`` is the row of ``vectors``.
-    ``rename_words`` (among ``texts``) are the words label renaming draws from."""
+    """Strings and their vectors, as one matrix: ``index[text]`` is the row of ``vectors``."""
 
-    def __init__(
-        self,
-        encoder: str,
-        texts: list[str],
-        vectors: np.ndarray,
-        dtype: str = "float32",
-        rename_words: list[str] | None = None,
-    ):
+    def __init__(self, encoder: str, texts: list[str], vectors: np.ndarray, dtype: str = "float32"):
         if len(texts) != len(vectors):
             raise ValueError(f"{len(texts)} texts but {len(vectors)} vectors")
         self.encoder = encoder
@@ -170,7 +162,6 @@ class LabelTable:
         self.texts = texts
         self.vectors = torch.from_numpy(np.ascontiguousarray(vectors, dtype=np.float32))
         self.index = {t: i for i, t in enumerate(texts)}
-        self.rename_words = list(rename_words or [])
 
     @property
     def dim(self) -> int:
@@ -186,15 +177,7 @@ class LabelTable:
         with atomic_dir(out) as tmp:
             save_file({"vectors": self.vectors.numpy()}, tmp / "vectors.safetensors")
             (tmp / "texts.json").write_text(
-                json.dumps(
-                    {
-                        "encoder": self.encoder,
-                        "dtype": self.dtype,
-                        "dim": self.dim,
-                        "texts": self.texts,
-                        "rename_words": self.rename_words,
-                    }
-                ),
+                json.dumps({"encoder": self.encoder, "dtype": self.dtype, "dim": self.dim, "texts": self.texts}),
                 encoding="utf-8",
             )
 
@@ -203,7 +186,21 @@ class LabelTable:
         path = Path(path)
         meta = load_json(path / "texts.json")
         vectors = load_file(str(path / "vectors.safetensors"))["vectors"]
-        return cls(meta["encoder"], list(meta["texts"]), vectors, meta["dtype"], meta.get("rename_words", []))
+        return cls(meta["encoder"], list(meta["texts"]), vectors, meta["dtype"])
+
+
+def table_of(texts: Iterable[str], embedder: Embedder, known: LabelTable | None = None) -> LabelTable:
+    """A table holding ``texts``: ``known`` itself when it holds them all, else their rows of
+    ``known`` and the others embedded through ``embedder``'s cache (strings never seen before:
+    a robot's labels, a translated question)."""
+    texts = list(dict.fromkeys(texts))
+    if known is not None and all(t in known.index for t in texts):
+        return known
+    missing = [t for t in texts if known is None or t not in known.index]
+    embedded = dict(zip(missing, embedder.embed(missing)))
+    rows = [embedded[t] if t in embedded else known.vectors[known.index[t]].numpy() for t in texts]
+    vectors = np.stack(rows) if rows else np.zeros((0, embedder.encoder.dim), dtype=np.float32)
+    return LabelTable(embedder.encoder_name, texts, vectors, embedder.dtype)
 
 
 def laplacian_pe(graph: Graph, k: int) -> np.ndarray:

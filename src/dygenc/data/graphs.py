@@ -5,7 +5,7 @@ One graph builder (:class:`GraphBuilder`) turns a frame's objects and labelled r
 empty graphs, drop consecutive duplicates, keep original times, normalize per question). What the
 labels say is read here too: which edge labels are actions (a verb's base form that the training
 answers name, :func:`action_edges`) and how a verb inflects (lemminflect), for grounding and
-renaming alike.
+translation alike.
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 A prompt is ``Based on scene graph, <graph>{graph}</graph>, {question}`` in the tokenizer's own chat
 template (a plain fallback for base models), followed by the answer and the template's end-of-turn
 marker when the answer is trained or scored. The graph part is ``k`` soft-token slots between the
-graph special tokens (DyGEnc; optionally followed by the question's retrieved subgraph as text, the
-hybrid), the textualized graphs (text baselines), or nothing (question only).
+graph special tokens (DyGEnc), the textualized graphs (text baselines), or nothing (question only).
+:class:`PromptLayouts` lays a batch's prompts out as each use needs them.
 
 Text that comes from users or data (questions, labels, answers) is tokenized with special-token
 parsing off, so a question that contains ``<|im_end|>`` or ``<graph>`` stays plain text and can never
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -128,11 +129,10 @@ class PromptBuilder:
     def encode(
         self, question: str, num_soft_tokens: int = 0, graph_text: str | None = None, answer: str | None = None
     ) -> EncodedPrompt:
-        """With soft tokens, ``graph_text`` (the retrieved subgraph) follows ``</graph>``; without,
-        it is the whole graph part (the text baselines)."""
+        """The graph part is ``num_soft_tokens`` slots, else ``graph_text`` (the text baselines), else none."""
         if num_soft_tokens:
             user = [*self.graph_prefix, self.graph_start, *[self.pad_id] * num_soft_tokens, self.graph_end]
-            user += self.plain(f" ({graph_text}), {question}" if graph_text else f", {question}")
+            user += self.plain(f", {question}")
         elif graph_text is not None:
             user = self.plain(f"Based on scene graph, {graph_text}, {question}")
         else:
@@ -215,3 +215,61 @@ class PromptBuilder:
             longs(targets),
             longs(target_row),
         )
+
+
+@dataclass
+class PromptInput:
+    """What one question's prompts are built from."""
+
+    question: str
+    answer: str | None
+    choices: list[str]
+    copyable: list[str]  # what its answer may copy (the episode's labels, the choices): decoding drafts
+    soft_tokens: int
+    graph_text: str | None = None  # the text baselines' graphs
+
+
+class PromptLayouts:
+    """The token layouts of a batch's prompts, each as a use needs it: ``answer`` (prompt + answer,
+    teacher forcing), ``prompt`` (left-padded, generation), ``choices`` (each choice after its
+    prompt, multiple-choice scoring) and ``drafts`` (what each answer may copy and the
+    ``draft_phrases`` the trained model's answers put before a label: decoding drafts)."""
+
+    KINDS = ("answer", "prompt", "choices", "drafts")
+
+    def __init__(self, prompts: PromptBuilder, kinds: Sequence[str], draft_phrases: Sequence[str] = ()) -> None:
+        unknown = set(kinds) - set(self.KINDS)
+        if unknown:
+            raise ValueError(f"unknown layouts {sorted(unknown)}; choose from {self.KINDS}")
+        if {"choices", "drafts"} & set(kinds) and "prompt" not in kinds:
+            raise ValueError("the choices and drafts layouts continue the prompt layout: ask for it too")
+        self.prompts = prompts
+        self.kinds = tuple(kinds)
+        self.draft_phrases = list(draft_phrases)
+
+    @classmethod
+    def answering(
+        cls, prompts: PromptBuilder, draft_phrases: Sequence[str] = (), choices: bool = False, drafts: bool = True
+    ) -> PromptLayouts:
+        """The layouts of greedy answering: the prompt, with the choices to score and the drafts to verify."""
+        kinds = ("prompt",) + (("choices",) if choices else ()) + (("drafts",) if drafts else ())
+        return cls(prompts, kinds, draft_phrases)
+
+    def __call__(self, inputs: Sequence[PromptInput]) -> dict[str, Any]:
+        """The :class:`~dygenc.data.batch.Batch` fields of the layouts asked for."""
+        p, n_soft, everyone = self.prompts, max(i.soft_tokens for i in inputs), list(range(len(inputs)))
+        out: dict[str, Any] = {}
+        if "answer" in self.kinds:
+            encoded = [p.encode(i.question, i.soft_tokens, i.graph_text, i.answer or "") for i in inputs]
+            out["answer_tokens"] = p.layout(encoded, everyone, n_soft, left_pad=False)
+        if "prompt" in self.kinds:
+            encoded = [p.encode(i.question, i.soft_tokens, i.graph_text) for i in inputs]
+            out["prompt_tokens"] = p.layout(encoded, everyone, n_soft, left_pad=True)
+        if "choices" in self.kinds:
+            choices = [(b, choice) for b, i in enumerate(inputs) for choice in i.choices]
+            if choices:
+                owners, texts = zip(*choices)
+                out["choice_tokens"] = p.continuations(list(texts), list(owners))
+        if "drafts" in self.kinds:
+            out["answer_drafts"] = [p.drafts(i.copyable, self.draft_phrases) for i in inputs]
+        return out

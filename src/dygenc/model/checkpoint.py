@@ -1,9 +1,13 @@
-"""Building a DyGEnc from its config, and saving / loading a trained one.
+"""Building a DyGEnc from its config, and saving / loading a trained one and stage 1's output.
 
 A saved model is a folder with ``config.json`` (the model config, the LLM and text encoder it needs,
-the feature widths, provenance) and ``weights.safetensors`` (:meth:`DyGEnc.trainable_state`: graph
-modules, projector, LoRA adapter, the graph special tokens, under the module's own names). The
-frozen LLM is referenced by id, not copied.
+the feature widths, what the training split says of its labels, provenance) and
+``weights.safetensors`` (:meth:`DyGEnc.trainable_state`: graph modules, projector, LoRA adapter, the
+graph special tokens, under the module's own names). The frozen LLM is referenced by id, not copied.
+
+Stage 1's output is a folder with ``align.json`` (its result, and the model settings and widths it
+was trained with) and, where it ran, ``graph_path.safetensors`` (``graph_path.*`` under
+:class:`DyGEnc`'s names and the head ``head.*``).
 """
 
 from __future__ import annotations
@@ -14,10 +18,12 @@ import os
 from pathlib import Path
 
 from safetensors.torch import load_file, save_file
+from torch import Tensor
 
-from dygenc.data.prompts import GRAPH_END, GRAPH_START
+from dygenc.data.embeddings import LabelTable
+from dygenc.data.prompts import GRAPH_END, GRAPH_START, PromptBuilder
 from dygenc.errors import DataError, ParamsError
-from dygenc.io import atomic_dir, load_json
+from dygenc.io import atomic_dir, load_json, write_json
 from dygenc.model.config import ModelConfig
 from dygenc.model.dygenc import DyGEnc
 from dygenc.model.llm import add_lora, load_llm
@@ -25,8 +31,23 @@ from dygenc.params import build_section, flatten
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "weights.safetensors"
-FORMAT_VERSION = 2
-REQUIRED_INFO = ("feature_dim", "question_dim", "text_encoder", "text_encoder_dtype", "lap_pe_k")
+FORMAT_VERSION = 3
+# the widths and encoder the model reads, and what the training split says of its labels
+# (:func:`~dygenc.data.shards.training_vocabulary`): what answering needs
+REQUIRED_INFO = (
+    "feature_dim",
+    "question_dim",
+    "text_encoder",
+    "text_encoder_dtype",
+    "lap_pe_k",
+    "answer_phrases",
+    "label_free_answers",
+    "relation_labels",
+    "object_contexts",
+    "action_contexts",
+)
+ALIGN_INFO = "align.json"
+ALIGN_WEIGHTS = "graph_path.safetensors"
 
 
 def build_model(config: ModelConfig, *, feature_dim: int, question_dim: int, attn_implementation: str):
@@ -51,9 +72,14 @@ def save_model(out: str | os.PathLike, model: DyGEnc, info: dict) -> None:
 
 
 def read_config(model_dir: str | os.PathLike) -> dict:
+    """A saved model's ``config.json``; a model of another format is refused, naming both versions."""
     config = load_json(Path(model_dir) / CONFIG_FILE)
-    if config.get("format_version") != FORMAT_VERSION:
-        raise DataError(f"{model_dir}: unsupported model format {config.get('format_version')!r}: retrain it")
+    version = config.get("format_version")
+    if version != FORMAT_VERSION:
+        raise DataError(
+            f"{model_dir}: a model of format {version!r}; this dygenc reads format {FORMAT_VERSION}: "
+            "retrain it with `dygenc train` (or `dvc repro`)"
+        )
     return config
 
 
@@ -93,3 +119,34 @@ def assert_same_architecture(trained: dict, asked: dict, source: str) -> None:
         trained_side = ", ".join(f"model.{k}={ours.get(k)!r}" for k in diff)
         asked_side = ", ".join(f"model.{k}={theirs[k]!r}" for k in diff)
         raise ParamsError(f"{source} was trained with {trained_side}, but the params ask for {asked_side}")
+
+
+def save_alignment(out: str | os.PathLike, info: dict, weights: dict[str, Tensor] | None = None) -> None:
+    """Writes stage 1's output folder atomically: ``info`` and, where stage 1 ran, its ``weights``."""
+    with atomic_dir(out) as tmp:
+        if weights is not None:
+            save_file(weights, str(tmp / ALIGN_WEIGHTS))
+        write_json(tmp / ALIGN_INFO, info)
+
+
+def start_from_alignment(
+    model: DyGEnc, align_dir: str | os.PathLike, table: LabelTable, prompts: PromptBuilder
+) -> dict:
+    """Hands stage 1 over to stage 2 (:meth:`DyGEnc.init_from_alignment`, the aligned projector's
+    map fitted on the table's short strings: labels and answers, what soft tokens stand for);
+    returns stage 1's record. Weights trained for another graph path or text encoder are refused,
+    naming both sides."""
+    align_dir = Path(align_dir)
+    info = load_json(align_dir / ALIGN_INFO)
+    if not info.get("enabled"):
+        return info
+    assert_same_architecture(info["model"], model.config.graph_path_settings(), f"stage 1 in {align_dir}")
+    if info["text_encoder"] != table.encoder:
+        raise DataError(
+            f"stage 1 in {align_dir} used text encoder {info['text_encoder']!r}, the embeddings {table.encoder!r}"
+        )
+    short = [t for t in table.texts if len(t.split()) <= 4]
+    model.init_from_alignment(
+        load_file(str(align_dir / ALIGN_WEIGHTS)), table.vectors[table.rows(short)], [prompts.plain(t) for t in short]
+    )
+    return info

@@ -25,7 +25,7 @@ class GraphEncoderConfig:
     heads: int
     hidden_dim: int
     dropout: float
-    pooling: str  # mean (the paper) | attention
+    pooling: str
 
     CHOICES: ClassVar[dict[str, str]] = {"pooling": "dygenc.model.graph_encoder:POOLINGS"}
 
@@ -36,8 +36,8 @@ class QFormerConfig:
     heads: int
     ffn_mult: int
     dropout: float
-    question_aware: bool  # add the question's embedding to the queries (the paper: false)
-    frame_offsets: int  # later layers also attend W frames before / after what the layer before found (0: the paper)
+    question_aware: bool
+    frame_offsets: int
 
 
 @dataclass
@@ -49,31 +49,18 @@ class LoRAConfig:
 
 
 @dataclass
-class SubgraphTextConfig:
-    """The question's PCST subgraph of its whole episode, textualized after the soft tokens."""
-
-    enabled: bool  # false: soft tokens only (the paper)
-    topk: int  # node prizes: the labels most similar to the question
-    topk_e: int  # edge prizes
-    cost_e: float  # cost of an edge: higher keeps fewer
-
-
-@dataclass
 class ModelConfig:
     """Everything that decides the architecture of a DyGEnc (or of a baseline without graph encoder)."""
 
-    variant: str  # dygenc | full_text | zero_shot | question_only
-    llm: str  # Hugging Face id or path; the packaged SmolLM2's id loads it offline
-    temporal_encoding: str  # none | rope | ape | te
-    time_scale: float  # normalized times [0, 1] become positions [0, time_scale]
-    frame_context: int  # neighbour frames on each side mixed into each graph token (0: the paper)
-    sequence_encoder: bool  # Q-Former on; off: every graph token goes to the LLM
+    variant: str
+    llm: str
+    temporal_encoding: str
+    time_scale: float
+    sequence_encoder: bool
     num_query_tokens: int
     graph_dim: int
     system_prompt: str
-    projector: str  # mlp (the paper) | aligned (starts in the LLM's embedding space; needs stage 1)
-    prompt_choices: bool  # list the answer choices in the prompt (the paper: no)
-    subgraph_text: SubgraphTextConfig  # G-Retriever's hybrid: the retrieved subgraph as text beside the soft tokens
+    projector: str
     gnn: GraphEncoderConfig
     qformer: QFormerConfig
     lora: LoRAConfig
@@ -114,7 +101,6 @@ GRAPH_PATH_KEYS = (
     "variant",
     "temporal_encoding",
     "time_scale",
-    "frame_context",
     "sequence_encoder",
     "num_query_tokens",
     "graph_dim",

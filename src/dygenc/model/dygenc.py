@@ -29,7 +29,7 @@ from dygenc.model.llm import Prefix, continuation_logprobs, greedy_decode, text_
 from dygenc.model.llm import prefill as prefill_llm
 from dygenc.model.projector import Projector
 from dygenc.model.qformer import QFormer
-from dygenc.model.temporal import FrameContext, build_temporal_encoding
+from dygenc.model.temporal import build_temporal_encoding
 
 
 @dataclass
@@ -55,7 +55,6 @@ class GraphPath(nn.Module):
             pooling=g.pooling,
             question_dim=question_dim,
         )
-        self.context = FrameContext(config.graph_dim, config.frame_context) if config.frame_context else None
         self.temporal = build_temporal_encoding(config.temporal_encoding, config.graph_dim, config.time_scale)
         self.sequence_encoder = (
             QFormer(
@@ -73,7 +72,7 @@ class GraphPath(nn.Module):
         )
 
     def reset_parameters(self) -> None:
-        for module in (self.encoder, self.context, self.temporal, self.sequence_encoder):
+        for module in (self.encoder, self.temporal, self.sequence_encoder):
             if hasattr(module, "reset_parameters"):
                 module.reset_parameters()
 
@@ -88,8 +87,6 @@ class GraphPath(nn.Module):
         else:  # each distinct graph pooled once; each question gathers its own sequence
             h = self.encoder(graphs.x, graphs.edge_index, graphs.edge_attr, graphs.node_graph, graphs.num_graphs)
             tokens = h[graphs.sequence.clamp(min=0)]  # [B, m, d]
-        if self.context is not None:
-            tokens = self.context(tokens, padding)
         tokens = self.temporal(tokens, graphs.t_norm).masked_fill(padding.unsqueeze(-1), 0.0)
         return tokens, padding
 

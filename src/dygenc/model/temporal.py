@@ -91,34 +91,3 @@ def build_temporal_encoding(kind: str, dim: int, time_scale: float) -> nn.Module
             f"model.temporal_encoding={kind!r} is not valid; choose one of: {', '.join(TEMPORAL_ENCODINGS)}"
         )
     return TEMPORAL_ENCODINGS[kind](dim, time_scale)
-
-
-class FrameContext(nn.Module):
-    """Mixes each graph token with its ``window`` neighbours on either side in time: token i gains
-    W_{+d} h_{i+d} + W_{-d} h_{i-d} for d = 1..window (zero beyond the sequence). A question about
-    the action after (or before) a named one then finds the named one's token and reads its
-    neighbour there, one lookup instead of two. The maps start at zero: at first the tokens are
-    exactly the paper's.
-
-    ``forward(tokens [B, m, d], padding [B, m]) -> [B, m, d]``.
-    """
-
-    def __init__(self, dim: int, window: int) -> None:
-        super().__init__()
-        self.window = window
-        self.after = nn.ModuleList(nn.Linear(dim, dim, bias=False) for _ in range(window))
-        self.before = nn.ModuleList(nn.Linear(dim, dim, bias=False) for _ in range(window))
-        self.reset_parameters()
-
-    def reset_parameters(self) -> None:
-        for linear in (*self.after, *self.before):
-            nn.init.zeros_(linear.weight)
-
-    def forward(self, tokens: Tensor, padding: Tensor) -> Tensor:
-        tokens = tokens.masked_fill(padding.unsqueeze(-1), 0.0)
-        out = tokens
-        for d in range(1, self.window + 1):
-            later = torch.nn.functional.pad(tokens[:, d:], (0, 0, 0, d))  # token i sees i + d
-            earlier = torch.nn.functional.pad(tokens[:, :-d], (0, 0, d, 0))  # and i - d
-            out = out + self.after[d - 1](later) + self.before[d - 1](earlier)
-        return out

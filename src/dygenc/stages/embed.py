@@ -9,7 +9,6 @@ from pathlib import Path
 
 from dygenc.data.embeddings import Embedder, LabelTable
 from dygenc.data.graphs import Episode
-from dygenc.data.renaming import draw_rename_words
 from dygenc.data.shards import iter_episodes, split_dirs
 from dygenc.io import write_json
 from dygenc.params import EmbedParams, Params
@@ -42,8 +41,7 @@ def episode_texts(episode: Episode) -> tuple[list[str], list[str]]:
 
 def run(shards: str | Path, out: str | Path, params: EmbedParams, log: Callable[[str], None] = print) -> dict:
     """Embeds every distinct label, question, answer and choice of every split once (through the
-    cache), and ``embed.rename_words`` words for label renaming (none any split uses), and writes
-    the :class:`LabelTable` the model reads."""
+    cache) and writes the :class:`LabelTable` the model reads."""
     occurrences = 0
     labels_seen: set[str] = set()
     texts: dict[str, None] = {}
@@ -55,12 +53,7 @@ def run(shards: str | Path, out: str | Path, params: EmbedParams, log: Callable[
             texts.update(dict.fromkeys(labels))
             texts.update(dict.fromkeys(questions))
     embedder = Embedder(params.encoder, params.dtype, params.cache_dir, params.batch_size)
-    rename_words = (
-        draw_rename_words(embedder.encoder.model.tokenizer.get_vocab(), texts, params.rename_words)
-        if params.rename_words
-        else []
-    )
-    ordered = sorted(texts.keys() | set(rename_words))
+    ordered = sorted(texts)
     vectors = embedder.embed(ordered)
     stats = {
         "encoder": params.encoder,
@@ -71,9 +64,8 @@ def run(shards: str | Path, out: str | Path, params: EmbedParams, log: Callable[
         "texts_encoded": embedder.texts_encoded,
         "cache_hits": len(ordered) - embedder.texts_encoded,
         "dim": int(vectors.shape[1]) if len(ordered) else 0,
-        "rename_words": len(rename_words),
     }
-    LabelTable(params.encoder, ordered, vectors, params.dtype, rename_words).save(out)
+    LabelTable(params.encoder, ordered, vectors, params.dtype).save(out)
     log(
         f"embed: {len(labels_seen)} distinct labels for {occurrences} label occurrences, "
         f"{stats['distinct_texts']} distinct strings with questions and answers; "

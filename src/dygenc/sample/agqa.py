@@ -6,7 +6,7 @@ Written into the output folder (replaced atomically)::
     AGQA_scene_graphs/AGQA_{split}_stsgs.pkl    video id -> {vertex id -> vertex} (pickle protocol 2)
     ENG.txt                                     class id -> English (JSON)
 
-A video is a scene of :mod:`dygenc.data.sample` (stations, a plan of verb-object actions, the
+A video is a scene of :mod:`dygenc.sample.star` (stations, a plan of verb-object actions, the
 person walking between stations) labelled with Action Genome's classes as AGQA numbers them:
 ``o1`` the person and ``o2``... the objects, ``r1``-``r3`` attention, ``r4``-``r9`` spatial and
 ``r10``-``r26`` contact relations, ``v000``... the verbs, ``c000``... the verb-object actions.
@@ -56,7 +56,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from dygenc.data.sample import (
+from dygenc.io import atomic_dir
+from dygenc.sample.star import (
     ACTIONS,
     CONTACT,
     OBJECTS,
@@ -69,7 +70,6 @@ from dygenc.data.sample import (
     new_video_id,
     simulate,
 )
-from dygenc.io import atomic_dir
 
 AGQA_SIZES = {"train": (1_600_872, 7_787), "test": (669_195, 1_814)}  # AGQA 2.0 balanced: questions, videos
 FPS = 24.0
