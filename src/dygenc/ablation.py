@@ -43,7 +43,7 @@ GRIDS: dict[str, dict[str, dict]] = {
     # paper Table III: components, with the text baselines and the question-only floor
     "components": {
         "zero_shot": {"model.variant": "zero_shot", "train.epochs": 0, **_NO_GRAPH},
-        # ~1,040 prompt tokens a question: batches of 32 run out of memory on a 24 GB machine
+        # every graph as text makes a long prompt: small micro-batches fit in a CPU machine's memory
         "full_text": {"model.variant": "full_text", "train.micro_batch_size": 4, **_NO_GRAPH},
         "GE": {
             "model.temporal_encoding": "none",

@@ -148,51 +148,62 @@ class Answerer:
             drafts=self.draft_phrases is not None,
         )
         collate = Collator(table, self.model.config, self.settings.max_graphs, layouts)
-        grounding_points = self.points and bool(self.settings.grounding.pointer_weight)
-        choices_point = self.points and bool(choice_pointer_weight)
         out: list[Answer] = []
         for start in range(0, len(asked), batch_size):
             part = list(asked[start : start + batch_size])
-            batch = collate(part)
-            with self.autocast():
-                shares = node_attention_shares(self.model, batch, part) if grounding_points or choices_point else None
-                soft = self.model.soft_tokens(batch)
-                chosen = [None] * len(part)
-                prefix = None
-                if choice_pointer_weight is not None:  # from a plain prefill, before decoding extends it
-                    prefix = self.model.prefill(batch, soft)
-                    pointer = shares if choices_point else None
-                    chosen = choice_scores(self.model, batch, prefix, part, pointer, choice_pointer_weight)
-                ids = self.model.generate(
-                    batch,
-                    self.settings.max_new_tokens,
-                    self.prompts.stop_ids,
-                    self.prompts.pad_id,
-                    soft,
-                    loop=self.greedy_loop,
-                    prefix=prefix if self.greedy_loop else None,
+            told = translations[start : start + batch_size]
+            out += self._answer_batch(collate(part), part, told, choice_pointer_weight, explain)
+        return out
+
+    def _answer_batch(
+        self,
+        batch: Batch,
+        samples: list[QuestionSample],
+        translations: list[Translation],
+        choice_pointer_weight: float | None,
+        explain: bool,
+    ) -> list[Answer]:
+        """One collated batch of translated questions answered, grounded and told back."""
+        grounding_points = self.points and bool(self.settings.grounding.pointer_weight)
+        choices_point = self.points and bool(choice_pointer_weight)
+        with self.autocast():
+            shares = node_attention_shares(self.model, batch, samples) if grounding_points or choices_point else None
+            soft = self.model.soft_tokens(batch)
+            chosen, prefix = [None] * len(samples), None
+            if choice_pointer_weight is not None:  # from a plain prefill, before decoding extends it
+                prefix = self.model.prefill(batch, soft)
+                pointer = shares if choices_point else None
+                chosen = choice_scores(self.model, batch, prefix, samples, pointer, choice_pointer_weight)
+            ids = self.model.generate(
+                batch,
+                self.settings.max_new_tokens,
+                self.prompts.stop_ids,
+                self.prompts.pad_id,
+                soft,
+                loop=self.greedy_loop,
+                prefix=prefix if self.greedy_loop else None,
+            )
+            attended = self.attended_frames(batch, samples) if explain else [[] for _ in samples]
+        generated = self.prompts.decode(ids)
+        lengths = [next((i for i, t in enumerate(r) if t in self.prompts.stop_ids), len(r)) for r in ids.tolist()]
+        pointer = shares if grounding_points else None
+        matches = self.grounder.match(generated, [episode_labels(s.frames) for s in samples], pointer)
+        out = []
+        for i, (sample, translation, text, match) in enumerate(zip(samples, translations, generated, matches)):
+            told = translation.grounded(self.grounder, text, match, sample.frames, pointer[i] if pointer else None)
+            out.append(
+                Answer(
+                    text=told.grounded if self.settings.grounding.enabled else told.generated,
+                    generated=told.generated,
+                    grounded=told.grounded,
+                    node=told.node,
+                    action=told.action,
+                    translation=translation,
+                    tokens=lengths[i],
+                    choice=chosen[i],
+                    attended_frames=attended[i],
                 )
-                attended = self.attended_frames(batch, part) if explain else [[] for _ in part]
-            generated = self.prompts.decode(ids)
-            lengths = [next((i for i, t in enumerate(r) if t in self.prompts.stop_ids), len(r)) for r in ids.tolist()]
-            pointer = shares if grounding_points else None
-            matches = self.grounder.match(generated, [episode_labels(s.frames) for s in part], pointer)
-            for i, (sample, text, match) in enumerate(zip(part, generated, matches)):
-                translation = translations[start + i]
-                told = translation.grounded(self.grounder, text, match, sample.frames, pointer[i] if pointer else None)
-                out.append(
-                    Answer(
-                        text=told.grounded if self.settings.grounding.enabled else told.generated,
-                        generated=told.generated,
-                        grounded=told.grounded,
-                        node=told.node,
-                        action=told.action,
-                        translation=translation,
-                        tokens=lengths[i],
-                        choice=chosen[i],
-                        attended_frames=attended[i],
-                    )
-                )
+            )
         return out
 
     def answer_episode(

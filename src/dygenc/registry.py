@@ -40,7 +40,7 @@ class DyGEncPyfunc(mlflow.pyfunc.PythonModel):
 
     The model is loaded and run on one thread of its own. The scoring server calls ``predict`` from
     a pool of threads, and each thread that runs torch keeps its own team of OpenMP threads spinning:
-    on 2 cores, answering from another thread than the one that had run the model took ~1.8x as long.
+    answering from another thread than the one that had run the model is much slower on few cores.
     """
 
     def load_context(self, context) -> None:
@@ -213,24 +213,7 @@ def register(params: Params, model_dir: str, eval_metrics: str, log=print) -> di
     version = mlflow.register_model(uri, cfg.registered_model, tags=tags)
     new_acc = float(tags["gate.accuracy"]) if tags["gate.accuracy"] else None
     old_acc = float(champion.tags["gate.accuracy"]) if champion and champion.tags.get("gate.accuracy") else None
-    if champion is None:
-        promote, reason = (
-            new_acc is not None,
-            ("no champion yet" if new_acc is not None else f"not evaluated on {GATE_SPLIT}: cannot be a champion"),
-        )
-    elif why := _not_comparable(champion, tags):
-        promote, reason = False, f"not comparable with champion v{champion.version}, kept: " + "; ".join(why)
-    elif new_acc > old_acc:
-        promote, reason = (
-            True,
-            f"{GATE_SPLIT} accuracy {new_acc:.4f} beats champion v{champion.version}'s {old_acc:.4f}",
-        )
-    else:
-        verb = "ties" if new_acc == old_acc else "does not beat"
-        promote, reason = (
-            False,
-            f"{GATE_SPLIT} accuracy {new_acc:.4f} {verb} champion v{champion.version}'s {old_acc:.4f}",
-        )
+    promote, reason = decide(champion, tags, new_acc, old_acc)
     client.update_model_version(
         cfg.registered_model,
         version.version,
@@ -266,6 +249,21 @@ def register(params: Params, model_dir: str, eval_metrics: str, log=print) -> di
         f"machine_learning and the model at {UI}/#/models/{cfg.registered_model}"
     )
     return decision
+
+
+def decide(champion, tags: dict[str, str], new_acc: float | None, old_acc: float | None) -> tuple[bool, str]:
+    """Whether a new version (its ``tags``, its ``val`` accuracy ``new_acc``) takes the champion
+    alias from ``champion`` (None: there is none), and why."""
+    if champion is None:
+        if new_acc is None:
+            return False, f"not evaluated on {GATE_SPLIT}: cannot be a champion"
+        return True, "no champion yet"
+    if why := _not_comparable(champion, tags):
+        return False, f"not comparable with champion v{champion.version}, kept: " + "; ".join(why)
+    if new_acc > old_acc:
+        return True, f"{GATE_SPLIT} accuracy {new_acc:.4f} beats champion v{champion.version}'s {old_acc:.4f}"
+    verb = "ties" if new_acc == old_acc else "does not beat"
+    return False, f"{GATE_SPLIT} accuracy {new_acc:.4f} {verb} champion v{champion.version}'s {old_acc:.4f}"
 
 
 def _registered(client: MlflowClient, cfg) -> bool:

@@ -15,8 +15,8 @@ whole in the reading process:
 
 1. a child process loads the pickle (restricted to plain data), turns each video into its frame
    graphs and action frames, writes them to a temporary file and exits, which returns the
-   unpickled structure's memory before episodes are built: unpickled, the vertices take ~6x the
-   pickle's size (2.5 GiB for a 431 MB pickle), the peak of the whole read;
+   unpickled structure's memory before episodes are built: unpickled, the vertices take several
+   times the pickle's size, the peak of the whole read;
 2. meanwhile this process streams the question file with ijson and spills the question records
    to temporary buckets, each holding the records of a run of videos in order of first appearance
    (on disk, about two thirds of the question file);

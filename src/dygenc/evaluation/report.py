@@ -14,7 +14,7 @@ def type_table(by_type: dict) -> dict[str, float]:
 
 
 def headline(result: dict, train: dict, eval_seconds: float) -> dict:
-    """The figures a terminal shows at a glance, on the reported split (test): accuracy, exact match,
+    """The figures a terminal shows at a glance, on the reported split (test): accuracy,
     multiple-choice accuracy, accuracy with another episode's graphs, accuracy per question type,
     the open-vocabulary test splits' accuracy, compression, and time. Short names: `dvc metrics
     show` prints one column each."""
@@ -27,7 +27,6 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
     }
     return {
         "accuracy": m["accuracy"],
-        "exact": m["exact_match"],
         "mc_acc": m.get("multiple_choice_accuracy"),
         "shuffled": split["shuffled_graphs"]["metrics"]["accuracy"],
         **type_table(split["by_type"]["accuracy"]),

@@ -21,8 +21,8 @@ from dygenc.model.config import LoRAConfig
 PACKAGED_LLM = "HuggingFaceTB/SmolLM2-135M-Instruct"
 _PACKAGED_ALIASES = {PACKAGED_LLM, "SmolLM2-135M-Instruct"}
 _PACKAGED_GGUF = "SmolLM2-135M-Instruct.Q4_1.gguf"
-# auto: eager on the CPU, where it trains prompts of ~50 tokens faster than SDPA; SDPA on a GPU and for
-# graphs as text (~1,000+ tokens: eager attention keeps every [tokens x tokens] matrix for backward)
+# auto: eager on the CPU, faster than SDPA for short prompts; SDPA on a GPU and for graphs as text
+# (long prompts: eager attention keeps every [tokens x tokens] matrix for backward)
 ATTENTION = ("auto", "eager", "sdpa", "flash_attention_2")
 
 
@@ -37,8 +37,8 @@ def packaged_gguf() -> Path | None:
 
 
 def dequantized_packaged_llm(cache_dir: str | os.PathLike | None = None) -> Path:
-    """The packaged SmolLM2 as a plain safetensors checkpoint, dequantized once (about 20 s) into the
-    cache and loaded from there afterwards."""
+    """The packaged SmolLM2 as a plain safetensors checkpoint, dequantized once into the cache and
+    loaded from there afterwards."""
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
     gguf = packaged_gguf()
@@ -152,8 +152,8 @@ class Prefix:
 
 
 # tokens of drafts one forward verifies, shared by the batch's rows: at batch 1 on a CPU a forward
-# reads every weight whatever its length, so 32 tokens cost about as much as one (64: a third more);
-# 48 hold two phrases that share a first token (threw, throw) each followed by ~8 labels
+# reads every weight whatever its length, so a few dozen tokens cost about as much as one; room for
+# two phrases that share a first token (threw, throw), each followed by an episode's labels
 DRAFT_TOKENS = 48
 
 
@@ -179,7 +179,7 @@ def prefill(llm: nn.Module, embeds: Tensor, attention_mask: Tensor, drafts: list
             use_cache=True,
         ).last_hidden_state
         # the last position as a 2-D [B, d] view: a bf16 linear over the strided 3-D slice that
-        # logits_to_keep=1 takes runs ~300x slower on the CPU (5 s instead of 17 ms at B = 32)
+        # logits_to_keep=1 takes runs far slower on the CPU
         logits = llm.get_output_embeddings()(hidden[:, -1])
         return Prefix(logits, cache, mask, position[:, -1:], full)
 

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 # Attention weights are at most 1: the gain lets Adam's small steps reach a bias that can outweigh
-# the content logits within one stage-1 run (stage 1 of the demo, val MC: 10 -> 0.847, 30 -> 0.860)
+# the content logits within one stage-1 run
 OFFSET_GAIN = 30.0
 
 

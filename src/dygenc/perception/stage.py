@@ -13,6 +13,7 @@ mapped to the vocabulary.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Callable
@@ -99,6 +100,85 @@ def _episode_frames(results: list[FrameResult], keep_changed_only: bool) -> tupl
     return frames, why
 
 
+def episode_ids(inputs: list[Path], episode_id: str | None) -> list[str]:
+    """One distinct episode id per input: ``episode_id`` for a single one, else each file's stem."""
+    if not inputs:
+        raise DataError("perceive: no input given")
+    if episode_id is not None and len(inputs) > 1:
+        raise DataError("--episode-id names one episode, but several inputs were given")
+    ids = [episode_id] if episode_id is not None else [episode_id_for(p) for p in inputs]
+    if len(set(ids)) != len(ids):
+        raise DataError(f"two inputs give the same episode id: {ids}")
+    return ids
+
+
+@dataclasses.dataclass
+class Recording:
+    """One input perceived: its provenance record and, where a frame kept a triplet, its episode."""
+
+    record: dict
+    episode: dict | None
+    every_request_failed: str | None  # why, where no request went through
+
+
+def perceive_recording(
+    path: Path,
+    kind: str,
+    episode_id: str,
+    perceiver: Perceiver,
+    params: Params,
+    mapper: Callable[[list[FrameResult]], dict] | None,
+    log: Callable[[str], None],
+) -> Recording:
+    """Key frames -> the method's triplets -> (mapped to the vocabulary) -> the episode's frames."""
+    cfg = params.perceive
+    keyframes = read_keyframes(path, cfg.interval_s, cfg.image_max_side, cfg.frame_rate)
+    log(f"perceive: {path} ({kind}): {len(keyframes)} key frames, method {cfg.method}")
+    results = _run_frames(perceiver, keyframes, cfg.concurrency)
+    counts = {s: sum(r.status == s for r in results) for s in STATUSES}
+    failed = (
+        f"{path}: every request failed; the first: {results[0].error}"
+        if counts["request_failed"] == len(results)
+        else None
+    )
+    mapping = mapper(results) if mapper else None
+    frames, why = _episode_frames(results, cfg.keep_changed_only)
+    record = {
+        "episode_id": episode_id,
+        "source": str(path),
+        "kind": kind,
+        "key_frames": len(results),
+        "frames_written": len(frames),
+        "status_counts": counts,
+        **({"vocabulary_mapping": mapping} if mapping is not None else {}),
+        "frames": [
+            {**r.provenance(), "written": w is None, **({"not_written": w} if w else {})} for r, w in zip(results, why)
+        ],
+    }
+    if frames:
+        log(
+            f"perceive: {episode_id}: {len(frames)} frames written; " + ", ".join(f"{k} {v}" for k, v in counts.items())
+        )
+    return Recording(record, {"episode_id": episode_id, "frames": frames} if frames else None, failed)
+
+
+def _totals(records: list[dict], perceiver: Perceiver, episodes: int, seconds: float) -> dict:
+    clients = perceiver.clients.items()
+    return {
+        "episodes": episodes,
+        "key_frames": sum(r["key_frames"] for r in records),
+        "frames_written": sum(r["frames_written"] for r in records),
+        **{s: sum(r["status_counts"][s] for r in records) for s in STATUSES},
+        "triplets_kept": sum(len(f["kept"]) for r in records for f in r["frames"]),
+        "triplets_dropped": sum(len(f["dropped"]) for r in records for f in r["frames"]),
+        "invalid_output_retries": perceiver.invalid_retries,
+        "requests": {n: c.requests for n, c in clients},
+        "request_retries": {n: c.retries for n, c in clients},
+        "cache_hits": {n: c.cache_hits for n, c in clients},
+        "seconds": round(seconds, 2),
+    }
+
+
 def perceive(
     inputs: list[Path],
     out: Path,
@@ -116,13 +196,7 @@ def perceive(
     """
     cfg = params.perceive
     started = time.perf_counter()
-    if not inputs:
-        raise DataError("perceive: no input given")
-    if episode_id is not None and len(inputs) > 1:
-        raise DataError("--episode-id names one episode, but several inputs were given")
-    ids = [episode_id] if episode_id is not None else [episode_id_for(p) for p in inputs]
-    if len(set(ids)) != len(ids):
-        raise DataError(f"two inputs give the same episode id: {ids}")
+    ids = episode_ids(inputs, episode_id)
     kinds = [input_kind(p) for p in inputs]
     if cfg.method == "vlm" and "captions" in kinds:
         path = inputs[kinds.index("captions")]
@@ -131,71 +205,41 @@ def perceive(
             "or caption_factual for captions"
         )
     asked = read_questions(questions, ids) if questions is not None else {}
-    vocabulary = Vocabulary.load(cfg.vocabulary) if cfg.vocabulary else None
-    embedder = Embedder(params.embed.encoder, params.embed.dtype, params.embed.cache_dir) if vocabulary else None
+    mapper = None
+    if cfg.vocabulary:
+        vocabulary = Vocabulary.load(cfg.vocabulary)
+        embedder = Embedder(params.embed.encoder, params.embed.dtype, params.embed.cache_dir)
+        mapper = functools.partial(
+            _map_vocabulary, vocabulary=vocabulary, embedder=embedder, min_similarity=cfg.min_similarity
+        )
     cache = ResponseCache(Path(cfg.cache_dir) if cfg.cache_dir else default_cache_dir() / "perception")
     perceiver = Perceiver(cfg, cache, images=any(k != "captions" for k in kinds))
     provenance = provenance or out.with_name(out.name.removesuffix(".jsonl") + ".provenance.json")
-
-    episodes, records, empty, failed = [], [], [], []
-    for path, kind, eid in zip(inputs, kinds, ids):
-        keyframes = read_keyframes(path, cfg.interval_s, cfg.image_max_side, cfg.frame_rate)
-        log(f"perceive: {path} ({kind}): {len(keyframes)} key frames, method {cfg.method}")
-        results = _run_frames(perceiver, keyframes, cfg.concurrency)
-        counts = {s: sum(r.status == s for r in results) for s in STATUSES}
-        if counts["request_failed"] == len(results):
-            failed.append(f"{path}: every request failed; the first: {results[0].error}")
-        mapping = _map_vocabulary(results, vocabulary, embedder, cfg.min_similarity) if vocabulary else None
-        frames, why = _episode_frames(results, cfg.keep_changed_only)
-        record = {
-            "episode_id": eid,
-            "source": str(path),
-            "kind": kind,
-            "key_frames": len(results),
-            "frames_written": len(frames),
-            "status_counts": counts,
-            **({"vocabulary_mapping": mapping} if mapping is not None else {}),
-            "frames": [
-                {**r.provenance(), "written": w is None, **({"not_written": w} if w else {})}
-                for r, w in zip(results, why)
-            ],
-        }
-        records.append(record)
-        if not frames:
-            empty.append(str(path))
-            continue
-        episode = {"episode_id": eid, "frames": frames, **({"qa": asked[eid]} if asked.get(eid) else {})}
-        parse_episode(episode, f"{out}: episode {eid}")  # what `dygenc answer` and prepare will accept
-        episodes.append(episode)
-        log(f"perceive: {eid}: {len(frames)} frames written; " + ", ".join(f"{k} {v}" for k, v in counts.items()))
-
-    totals = {
-        "episodes": len(episodes),
-        "key_frames": sum(r["key_frames"] for r in records),
-        "frames_written": sum(r["frames_written"] for r in records),
-        **{s: sum(r["status_counts"][s] for r in records) for s in STATUSES},
-        "triplets_kept": sum(len(f["kept"]) for r in records for f in r["frames"]),
-        "triplets_dropped": sum(len(f["dropped"]) for r in records for f in r["frames"]),
-        "invalid_output_retries": perceiver.invalid_retries,
-        "requests": {n: c.requests for n, c in perceiver.clients.items()},
-        "request_retries": {n: c.retries for n, c in perceiver.clients.items()},
-        "cache_hits": {n: c.cache_hits for n, c in perceiver.clients.items()},
-        "seconds": round(time.perf_counter() - started, 2),
-    }
+    recordings = [perceive_recording(p, k, e, perceiver, params, mapper, log) for p, k, e in zip(inputs, kinds, ids)]
+    episodes = []
+    for recording in recordings:
+        if recording.episode is not None:
+            eid = recording.episode["episode_id"]
+            episode = {**recording.episode, **({"qa": asked[eid]} if asked.get(eid) else {})}
+            parse_episode(episode, f"{out}: episode {eid}")  # what `dygenc answer` and prepare will accept
+            episodes.append(episode)
+    records = [r.record for r in recordings]
+    totals = _totals(records, perceiver, len(episodes), time.perf_counter() - started)
+    formats = {n: {"used": c.response_format, "refused": c.format_refusals} for n, c in perceiver.clients.items()}
     write_json(
         provenance,
         {
             "method": cfg.method,
             "params": dataclasses.asdict(cfg),
-            "structured_output": {
-                n: {"used": c.response_format, "refused": c.format_refusals} for n, c in perceiver.clients.items()
-            },
+            "structured_output": formats,
             "totals": totals,
             "episodes": records,
         },
     )
+    failed = [r.every_request_failed for r in recordings if r.every_request_failed]
     if failed:
         raise ServerError("; ".join(failed) + f" (provenance in {provenance})")
+    empty = [r.record["source"] for r in recordings if r.episode is None]
     if empty:
         raise DataError(
             f"no key frame of {', '.join(empty)} gave a triplet; see {provenance} for each frame's "
