@@ -54,8 +54,8 @@ demo: sample repro
 
 # The formatter and linter check (they never rewrite here: `ruff format` / `ruff check --fix` do).
 test: install-dev
-	$(BIN)/ruff format --check src tests benchmarks
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks tools
+	$(BIN)/ruff check src tests benchmarks tools
 	$(BIN)/python -m pytest
 
 ui: install

@@ -161,3 +161,18 @@ def test_serve_and_the_readme_curl_request(reproduced):
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=60)
+
+
+def test_the_results_table_is_the_committed_headline(tmp_path):
+    """tools/readme_results.py --check passes on the committed README and summary, and fails once the
+    summary says anything else."""
+    script = [sys.executable, str(ROOT / "tools" / "readme_results.py"), "--check"]
+    checked = subprocess.run(script, capture_output=True, text=True)
+    assert checked.returncode == 0, checked.stdout
+    summary = json.loads((ROOT / "metrics" / "summary.json").read_text())
+    readme = (ROOT / "README.md").read_text()
+    assert f"| accuracy (open-ended answers, the benchmarks' rule) | **{summary['accuracy']:.3f}** |" in readme
+    drifted = tmp_path / "summary.json"
+    drifted.write_text(json.dumps({**summary, "mc_acc": summary["mc_acc"] - 0.1}))
+    changed = subprocess.run([*script, "--summary", str(drifted)], capture_output=True, text=True)
+    assert changed.returncode == 1 and "differs" in changed.stdout

@@ -14,12 +14,10 @@ from dygenc.sample.star import (
     NOVEL_SPLITS,
     NOVEL_VERB_FORMS,
     OBJECT_SYNONYMS,
-    OBJECTS,
-    VERB_FORMS,
-    VERBS,
     answer_prior_accuracy,
     write_sample,
 )
+from dygenc.sample.world import OBJECTS, VERB_FORMS, VERBS
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -122,7 +122,8 @@ def test_switched_off_it_leaves_the_episode_as_it_is(embedder):
 
 
 def test_renaming_a_sample_renames_labels_whole_words_and_every_form_of_a_verb():
-    from dygenc.translation import rename_sample, rename_text
+    from dygenc.data.graphs import rename_text
+    from dygenc.translation import rename_sample
 
     sample = wiping()
     renamed = rename_sample(sample, {"book": "box"}, {"sip": "drink"})

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -39,28 +38,13 @@ from dygenc.data.graphs import (
     inflect_like,
     label_contexts,
     normalize_answer,
+    rename_text,
     verb_forms,
     verb_lemmas,
 )
 from dygenc.data.shards import QuestionSample
 from dygenc.grounding import GroundedAnswer, Grounder, LabelAttention, Match, with_verb
 from dygenc.params import TranslationParams
-
-
-def rename_text(text: str, mapping: dict[str, str]) -> str:
-    """``text`` with every label of ``mapping`` (whole words, any case) replaced, a capital initial kept."""
-    if not mapping or not text:
-        return text
-    lower = {k.lower(): v for k, v in mapping.items()}
-    pattern = re.compile(
-        r"\b(" + "|".join(re.escape(k) for k in sorted(lower, key=len, reverse=True)) + r")\b", re.IGNORECASE
-    )
-
-    def swap(match: re.Match) -> str:
-        new = lower[match.group(0).lower()]
-        return new[0].upper() + new[1:] if match.group(0)[0].isupper() else new
-
-    return pattern.sub(swap, text)
 
 
 def rename_sample(sample: QuestionSample, objects: dict[str, str], actions: dict[str, str]) -> QuestionSample:

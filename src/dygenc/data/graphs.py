@@ -409,6 +409,22 @@ def answer_matches(prediction: str, answer: str | None) -> bool:
     return f" {normalize_answer(answer)} " in f" {normalize_answer(prediction)} "
 
 
+def rename_text(text: str, mapping: dict[str, str]) -> str:
+    """``text`` with every label of ``mapping`` (whole words, any case) replaced, a capital initial kept."""
+    if not mapping or not text:
+        return text
+    lower = {k.lower(): v for k, v in mapping.items()}
+    pattern = re.compile(
+        r"\b(" + "|".join(re.escape(k) for k in sorted(lower, key=len, reverse=True)) + r")\b", re.IGNORECASE
+    )
+
+    def swap(match: re.Match) -> str:
+        new = lower[match.group(0).lower()]
+        return new[0].upper() + new[1:] if match.group(0)[0].isupper() else new
+
+    return pattern.sub(swap, text)
+
+
 def textualize(graph: Graph, t: int | float | str) -> str:
     """The authors' text form of one graph, used by the full-text baselines and compression counts."""
     nodes = ", ".join(f"{i}: {label}" for i, label in enumerate(graph.nodes))

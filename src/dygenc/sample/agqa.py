@@ -57,7 +57,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from dygenc.io import atomic_dir
-from dygenc.sample.star import (
+from dygenc.sample.world import (
     ACTIONS,
     CONTACT,
     OBJECTS,

@@ -1,0 +1,285 @@
+"""The household world both sample generators draw from: STAR's objects, relationships and verbs,
+the actions (verb-object pairs) each object affords, scenes of stations, and the person's frames
+over time. The question families and the dataset layouts live in ``star.py`` and ``agqa.py``."""
+
+from __future__ import annotations
+
+import random
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+OBJECTS = (
+    "person",
+    "broom",
+    "picture",
+    "closet/cabinet",
+    "blanket",
+    "window",
+    "table",
+    "paper/notebook",
+    "refrigerator",
+    "pillow",
+    "cup/glass/bottle",
+    "shelf",
+    "shoe",
+    "medicine",
+    "phone/camera",
+    "box",
+    "sandwich",
+    "book",
+    "bed",
+    "clothes",
+    "mirror",
+    "sofa/couch",
+    "floor",
+    "bag",
+    "dish",
+    "laptop",
+    "door",
+    "towel",
+    "food",
+    "chair",
+    "doorknob",
+    "doorway",
+    "groceries",
+    "hands",
+    "light",
+    "vacuum",
+    "television",
+)
+RELATIONSHIPS = (
+    "on",
+    "behind",
+    "in_front_of",
+    "on_the_side_of",
+    "above",
+    "beneath",
+    "drinking_from",
+    "have_it_on_the_back",
+    "wearing",
+    "holding",
+    "lying_on",
+    "covered_by",
+    "carrying",
+    "eating",
+    "leaning_on",
+    "sitting_on",
+    "twisting",
+    "writing_on",
+    "standing_on",
+    "touching",
+    "wiping",
+    "at",
+    "under",
+    "near",
+)
+# verb -> (base, past, participle, action-class phrase)
+VERB_FORMS = {
+    "close": ("close", "closed", "closed", "close a {}"),
+    "drink": ("drink from", "drank from", "drunk from", "drink from a {}"),
+    "eat": ("eat", "ate", "eaten", "eat a {}"),
+    "grasp": ("grasp onto", "grasped onto", "grasped onto", "grasp onto a {}"),
+    "hold": ("hold", "held", "held", "hold a {}"),
+    "lie": ("lie on", "lay on", "lain on", "lie on a {}"),
+    "open": ("open", "opened", "opened", "open a {}"),
+    "put": ("put down", "put down", "put down", "put a {} somewhere"),
+    "sit": ("sit on", "sat on", "sat on", "sit on a {}"),
+    "stand": ("stand on", "stood on", "stood on", "stand on a {}"),
+    "take": ("take", "took", "taken", "take a {} from somewhere"),
+    "throw": ("throw", "threw", "thrown", "throw a {} somewhere"),
+    "tidy": ("tidy up", "tidied up", "tidied up", "tidy up a {}"),
+    "turn": ("turn on", "turned on", "turned on", "turn on a {}"),
+    "walk": ("walk through", "walked through", "walked through", "walk through a {}"),
+    "wash": ("wash", "washed", "washed", "wash a {}"),
+    "watch": ("watch", "watched", "watched", "watch a {}"),
+}
+VERBS = tuple(VERB_FORMS)
+PORTABLE = (
+    "broom",
+    "picture",
+    "blanket",
+    "paper/notebook",
+    "pillow",
+    "cup/glass/bottle",
+    "shoe",
+    "medicine",
+    "phone/camera",
+    "box",
+    "sandwich",
+    "book",
+    "clothes",
+    "bag",
+    "dish",
+    "laptop",
+    "towel",
+    "food",
+    "groceries",
+    "vacuum",
+)
+FIXTURES = (
+    "closet/cabinet",
+    "window",
+    "table",
+    "refrigerator",
+    "shelf",
+    "bed",
+    "mirror",
+    "sofa/couch",
+    "floor",
+    "door",
+    "chair",
+    "doorknob",
+    "doorway",
+    "hands",
+    "light",
+    "television",
+)
+OPENABLE = ("door", "refrigerator", "closet/cabinet", "box", "laptop", "book", "window", "bag")
+VERB_OBJECTS = {
+    "open": OPENABLE,
+    "close": OPENABLE,
+    "take": PORTABLE,
+    "put": PORTABLE,
+    "hold": PORTABLE,
+    "throw": ("blanket", "pillow", "shoe", "clothes", "bag", "towel", "box", "food", "paper/notebook", "broom", "book"),
+    "tidy": ("closet/cabinet", "blanket", "clothes", "shelf", "table", "towel", "broom", "bed"),
+    "wash": ("cup/glass/bottle", "dish", "clothes", "table", "window", "mirror", "towel", "hands"),
+    "sit": ("chair", "sofa/couch", "bed", "table", "floor"),
+    "lie": ("bed", "sofa/couch", "floor", "blanket"),
+    "eat": ("sandwich", "food", "medicine"),
+    "drink": ("cup/glass/bottle",),
+    "watch": ("television", "picture", "laptop", "window", "mirror", "phone/camera", "book"),
+    "turn": ("light", "television", "laptop", "phone/camera"),
+    "grasp": ("doorknob",),
+    "stand": ("chair", "floor"),
+    "walk": ("doorway",),
+}
+CONTACT = {
+    "open": "touching",
+    "close": "touching",
+    "take": "holding",
+    "put": "holding",
+    "hold": "holding",
+    "throw": "holding",
+    "tidy": "touching",
+    "wash": "wiping",
+    "sit": "sitting_on",
+    "lie": "lying_on",
+    "eat": "eating",
+    "drink": "drinking_from",
+    "turn": "touching",
+    "grasp": "twisting",
+    "stand": "standing_on",
+    "watch": "in_front_of",
+    "walk": "near",
+}
+SPATIAL = ("in_front_of", "near", "on_the_side_of")
+SUPPORT = ("on", "beneath", "on_the_side_of", "above")
+
+
+@dataclass(frozen=True)
+class Action:
+    verb: str
+    obj: str
+
+    @property
+    def forms(self) -> tuple[str, str, str, str]:
+        return VERB_FORMS[self.verb]
+
+    def phrase(self, form: int) -> str:
+        return f"{self.forms[form]} the {self.obj}"
+
+
+ACTIONS = tuple(Action(verb, obj) for verb in VERBS for obj in VERB_OBJECTS[verb])
+OBJECT_VERBS: dict[str, list[str]] = defaultdict(list)
+for _action in ACTIONS:
+    OBJECT_VERBS[_action.obj].append(_action.verb)
+
+
+
+@dataclass
+class Scene:
+    stations: list[list[str]]  # objects reachable from one spot
+    routine: bool
+    plan: list[Action]
+
+    def station_of(self, obj: str) -> int:
+        return next(i for i, objs in enumerate(self.stations) if obj in objs)
+
+    @property
+    def objects(self) -> list[str]:
+        return [o for objs in self.stations for o in objs]
+
+
+def make_scene(rng: random.Random) -> Scene:
+    """Random stations and an action plan over them (a repeated routine for Prediction episodes)."""
+    while True:
+        fixtures = rng.sample(FIXTURES, rng.randint(2, 4))
+        items = rng.sample(PORTABLE, rng.randint(3, 6))
+        stations = [[f] for f in fixtures]
+        for item in items:
+            rng.choice(stations).append(item)
+        objects = {o for s in stations for o in s}
+        candidates = [a for a in ACTIONS if a.obj in objects]
+        if len(candidates) >= 6:
+            break
+    routine = rng.random() < 0.5
+    if routine:
+        pattern = rng.sample(candidates, rng.randint(2, 3))
+        prefix = [a for a in rng.sample(candidates, rng.randint(0, 2)) if a not in pattern]
+        plan = prefix + pattern + pattern[:-1]
+        plan.append(pattern[-1])  # the action the clip stops before (the Prediction answer)
+    else:
+        plan = []
+        for _ in range(rng.randint(2, 6)):
+            choice = rng.choice([a for a in candidates if not plan or a != plan[-1]])
+            plan.append(choice)
+    return Scene(stations=stations, routine=routine, plan=plan)
+
+
+@dataclass
+class FrameState:
+    station: int | None  # None while walking between stations
+    action: Action | None
+    spatial: dict[str, str]  # station object -> person's spatial relation to it
+
+
+def simulate(scene: Scene, rng: random.Random, spatial: Sequence[str] = SPATIAL) -> list[FrameState]:
+    """Graph states over time; the last action of a routine episode is not performed (the clip
+    ends before it). ``spatial`` holds the person's spatial relations to station objects (another
+    dataset's vocabulary of the same length draws the same random numbers)."""
+    performed = scene.plan[:-1] if scene.routine else scene.plan
+    states: list[FrameState] = []
+    station: int | None = None
+    relations: dict[str, str] = {}
+
+    def stay(action: Action | None, count: int) -> None:
+        for _ in range(count):
+            if rng.random() < 0.3 and relations:  # the person shifts a little
+                obj = rng.choice(sorted(relations))
+                relations[obj] = rng.choice(spatial)
+            states.append(FrameState(station, action, dict(relations)))
+
+    for action in performed:
+        target = scene.station_of(action.obj)
+        if target != station:
+            if station is not None:
+                station, relations = None, {}
+                stay(None, 1)
+            station = target
+            relations = {o: rng.choice(spatial) for o in scene.stations[station]}
+        stay(None, rng.randint(0, 1))
+        stay(action, rng.randint(1, 2))
+    stay(None, 1)
+    return states
+
+
+def new_video_id(rng: random.Random, taken: set[str]) -> str:
+    """A fresh 5-character video id, as Charades names its videos, added to ``taken``."""
+    alphabet = "0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZ"
+    while True:
+        vid = "".join(rng.choice(alphabet) for _ in range(5))
+        if vid not in taken:
+            taken.add(vid)
+            return vid
