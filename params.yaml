@@ -10,6 +10,9 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
   test_questions: 400           # the reported figures: never used to choose anything
   novel_questions: 200          # each open-vocabulary split (test_ / val_novel_objects, test_ / val_novel_verbs; 0: none)
   questions_per_type: 2         # at most this many questions of each type per episode
+  agqa_train_questions: 4000    # AGQA-format questions over the same world, in data/agqa (0: none)
+  agqa_test_questions: 400
+  agqa_questions_per_video: 8
 
 prepare:
   dataset: star                 # star | agqa | episodes (the raw files' format)
@@ -21,6 +24,10 @@ prepare:
     test_novel_verbs: test_novel_verbs
     val_novel_objects: val_novel_objects
     val_novel_verbs: val_novel_verbs
+  also:                         # further datasets in folders under --raw, prepared into the same splits
+    agqa:
+      dataset: agqa
+      splits: {train: train, val: train, test_agqa: test, test_novel_phrasing: novel_phrasing}
   val_fraction: 0.1             # where val and train read one raw split: the share of its videos val takes
   max_graphs: 60                # questions with more unique graphs are dropped from the capped splits (the paper's cap)
   capped_splits: [train, val]
@@ -118,7 +125,7 @@ translation:                    # answering: labels no training episode has rena
   context_weight: 1.0           # a pair's score: text cosine + w x the share of the label's edge context the training label shares (0: cosine alone)
 
 evaluate:
-  splits: [test, test_novel_objects, test_novel_verbs, val, val_novel_objects, val_novel_verbs]   # the first is reported; the val splits chose settings
+  splits: [test, test_agqa, test_novel_phrasing, test_novel_objects, test_novel_verbs, val, val_novel_objects, val_novel_verbs]   # the first is reported; the val splits chose settings
   limit_questions: null         # the first N questions of each split only (costly variants)
   batch_size: 32
   max_new_tokens: 20

@@ -163,7 +163,8 @@ def bench_size(work: Path, seed: int, split_sizes: dict[str, int], params: Param
     """Writes one sample into ``work``, runs prepare, a cold and a warm embed on it, and measures them."""
     raw, shards, labels = work / "raw", work / "shards", work / "labels"
     _, sample_s = timed(write_sample, raw, seed, split_sizes)
-    prepare_stats, prepare_s = timed(prepare, raw, shards, params.prepare, quiet)
+    star = dataclasses.replace(params.prepare, also={})  # the STAR-format sample alone
+    prepare_stats, prepare_s = timed(prepare, raw, shards, star, quiet)
     embed_params = dataclasses.replace(params.embed, cache_dir=str(work / "cache"))  # fresh: cold
     cold, cold_s = timed(embed, shards, labels, embed_params, quiet)
     warm, warm_s = timed(embed, shards, labels, embed_params, quiet)
@@ -359,6 +360,8 @@ def bench_agqa_size(work: Path, total: int, params_path: Path, seed: int, embed_
             "prepare.dataset=agqa",
             "-S",
             "prepare.splits={train: train, val: train, test: test}",
+            "-S",
+            "prepare.also={}",
             "--raw",
             str(raw),
             "--out",

@@ -53,9 +53,14 @@ def prepare_sample(root: Path) -> tuple[Path, Path]:
             "sample.val_questions=40",
             "-S",
             "sample.test_questions=40",
+            "-S",
+            "sample.agqa_train_questions=0",
+            "-S",
+            "sample.agqa_test_questions=0",
         ]
     )
-    main(["prepare", "-S", "prepare.dataset=star", "--raw", str(root / "data"), "--out", str(root / "shards")])
+    star = ["-S", "prepare.dataset=star", "-S", "prepare.also={}"]  # the STAR-format sample alone
+    main(["prepare", *star, "--raw", str(root / "data"), "--out", str(root / "shards")])
     main(["embed", "--shards", str(root / "shards"), "--out", str(root / "embeddings")])
     return root / "shards", root / "embeddings"
 

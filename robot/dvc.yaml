@@ -19,7 +19,7 @@ stages:
           cache: false
 
   robot_prepare:
-    cmd: dygenc --params ../params.yaml prepare -S prepare.dataset=episodes -S 'prepare.splits={"val":"val"}' -S prepare.max_graphs=null --raw episodes.jsonl --out shards --metrics prepare.json
+    cmd: dygenc --params ../params.yaml prepare -S prepare.dataset=episodes -S 'prepare.splits={"val":"val"}' -S 'prepare.also={}' -S prepare.max_graphs=null --raw episodes.jsonl --out shards --metrics prepare.json
     deps:
       - episodes.jsonl
       - ../src/dygenc/cli.py

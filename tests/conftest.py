@@ -116,6 +116,10 @@ def prepared(tmp_path_factory):
                 "sample.test_questions=24",
                 "-S",
                 "sample.novel_questions=16",
+                "-S",
+                "sample.agqa_train_questions=48",
+                "-S",
+                "sample.agqa_test_questions=16",
             ]
         )
         == 0
@@ -274,7 +278,14 @@ def make_tiny_project(root: Path, tiny_llm_dir: Path, items=("dvc.yaml", "params
         (shutil.copytree if (project_root / item).is_dir() else shutil.copy)(project_root / item, root / item)
     (root / ".venv").symlink_to(sys.prefix)
     params = yaml.safe_load((root / "params.yaml").read_text())
-    params["sample"].update(train_questions=48, val_questions=16, test_questions=16, novel_questions=8)
+    params["sample"].update(
+        train_questions=48,
+        val_questions=16,
+        test_questions=16,
+        novel_questions=8,
+        agqa_train_questions=32,
+        agqa_test_questions=16,
+    )
     params["model"].update(llm=str(tiny_llm_dir), graph_dim=32)
     params["model"]["gnn"].update(layers=2, heads=2, hidden_dim=32)
     params["model"]["qformer"].update(heads=2, ffn_mult=2)

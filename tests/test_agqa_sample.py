@@ -9,7 +9,18 @@ from dygenc.cli import main
 from dygenc.data.agqa import load_restricted_pickle
 from dygenc.data.graphs import normalize_answer
 from dygenc.data.shards import iter_episodes
-from dygenc.sample.agqa import AG_CONTACT, GERUND, PLURAL, REL_FORMS, VERB_FORMS, split_videos, write_agqa_sample
+from dygenc.sample.agqa import (
+    AG_CONTACT,
+    GERUND,
+    NOVEL_PHRASING,
+    PLURAL,
+    REL_FORMS,
+    VERB_FORMS,
+    it_phrase,
+    split_videos,
+    write_agqa_sample,
+)
+from dygenc.sample.phrasing import held_out_forms
 
 FIELDS = [
     "question",
@@ -84,7 +95,7 @@ def test_question_records_have_agqa_fields_and_categories(agqa_dir):
         assert set(record["global"]) <= REASONING
         assert record["semantic"] in {"object", "relation", "action"}
         assert record["structural"] in {"query", "compare", "choose", "logic", "verify"}
-        assert record["ans_type"] == ("binary" if record["answer"] in ("Yes", "No") else "open")
+        assert record["ans_type"] == ("binary" if record["answer"] in ("Yes", "No", "Before", "After") else "open")
         assert isinstance(record["steps"], int) and record["novel_comp"] in (0, 1) and record["more_steps"] == 0
         for span, ids in record["sg_grounding"].items():
             assert span == "X-X" or record["question"][slice(*map(int, span.split("-")))]
@@ -193,7 +204,9 @@ def _alternatives(words) -> str:
     return "|".join(re.escape(w) for w in sorted(words, key=len, reverse=True))
 
 
+VERB_OF_IT = {it_phrase(verb): verb for verb in VERB_FORMS}
 R, P, V = _alternatives(BASES), _alternatives(PARTICIPLES), _alternatives(VERB_OF_BASE)
+IT = _alternatives(VERB_OF_IT)
 A = rf"(?:{_alternatives(VERB_OF_GERUND)}) the \w+"
 
 
@@ -241,6 +254,9 @@ class Seen:
             runs += sorted((t, verb, obj) for verb, obj in current - previous)
             previous = current
         return runs
+
+    def done(self, verb, obj):  # times of the frames where the person does verb to obj
+        return [t for t, e in self.frames if (obj, verb) in e]
 
     def length(self, action):
         times = [t for t, _ in self.acting(action)]
@@ -329,6 +345,25 @@ ORACLE = [
         rf"Were they (?P<p>{P}) the (?P<o>\w+) while (?P<a>{A})",
         lambda s, m: yes(s.holds(m["o"], m["p"], s.acting(m["a"]))),
     ),
+    (
+        rf"Did they (?P<v>{V}) the (?P<o>\w+) before or after (?P<a>{A})",
+        lambda s, m: (
+            "Before" if max(s.done(VERB_OF_BASE[m["v"]], m["o"])) < min(t for t, _ in s.acting(m["a"])) else "After"
+        ),
+    ),
+    (
+        rf"Were they (?P<a>{A}) (?P<w>first|last)",
+        lambda s, m: yes(
+            s.actions()[0 if m["w"] == "first" else -1][1:]
+            == (VERB_OF_GERUND[m["a"].rsplit(" the ", 1)[0]], m["a"].rsplit(" the ", 1)[1])
+        ),
+    ),
+    (
+        rf"Did they (?P<v>{V}) the (?P<o>\w+) or (?P<u>{IT})",
+        lambda s, m: (
+            f"{VERB_FORMS[one({VERB_OF_BASE[m['v']], VERB_OF_IT[m['u']]} & {v for _, v, o in s.actions() if o == m['o']})][1]} the {m['o']}"
+        ),
+    ),
 ]
 ORACLE = [(re.compile(pattern + r"\?"), answer) for pattern, answer in ORACLE]
 
@@ -352,6 +387,8 @@ def test_generated_data_prepares_and_every_answer_follows_from_the_graphs(agqa_d
                     "prepare.dataset=agqa",
                     "-S",
                     "prepare.splits={train: train, test: test}",
+                    "-S",
+                    "prepare.also={}",
                     "--raw",
                     str(agqa_dir),
                     "--out",
@@ -371,3 +408,26 @@ def test_generated_data_prepares_and_every_answer_follows_from_the_graphs(agqa_d
                 assert normalize_answer(oracle(episode, question)) == question.answer, question.question
                 checked[question.categories["structural"][0]] += 1
     assert sum(checked.values()) == stats["train"]["questions"] + 900 and len(checked) == 5
+
+
+def test_questions_reworded_and_in_held_out_wordings_are_the_same_questions(agqa_dir, tmp_path):
+    """The mixed sample's AGQA part words each question in trained forms at random; its
+    ``novel_phrasing`` split asks the test questions again with held-out forms, which no training
+    question uses. Everything but the question text is the same as the templates' own data."""
+    sizes = {"train": 2500, "test": 900}
+    write_agqa_sample(tmp_path / "worded", 3, sizes, reworded=True, novel_phrasing=True)
+    held_out = re.compile(rf"\b(?:{_alternatives(held_out_forms())})\b")
+    for split in ("train", "test"):
+        plain, worded = questions(agqa_dir, split), questions(tmp_path / "worded", split)
+        assert list(plain) == list(worded)
+        assert all({**worded[q], "question": plain[q]["question"]} == plain[q] for q in plain)
+        assert not any(held_out.search(r["question"]) for r in worded.values()), split
+        changed = sum(worded[q]["question"] != plain[q]["question"] for q in plain) / len(plain)
+        assert 0.3 < changed < 0.9, (split, changed)  # the templates' own wording stays one of the forms
+    test, novel = questions(agqa_dir, "test"), questions(tmp_path / "worded", NOVEL_PHRASING)
+    assert [q.removeprefix(NOVEL_PHRASING) for q in novel] == [q.removeprefix("test") for q in test]
+    for qid, record in novel.items():
+        twin = test["test" + qid.removeprefix(NOVEL_PHRASING)]
+        assert held_out.search(record["question"]) and {**record, "question": twin["question"]} == twin
+    graphs = tmp_path / "worded" / "AGQA_scene_graphs"
+    assert (graphs / f"AGQA_{NOVEL_PHRASING}_stsgs.pkl").read_bytes() == (graphs / "AGQA_test_stsgs.pkl").read_bytes()

@@ -26,6 +26,10 @@ def pipeline(tmp_path_factory):
                 "sample.test_questions=20",
                 "-S",
                 "sample.novel_questions=8",
+                "-S",
+                "sample.agqa_train_questions=32",
+                "-S",
+                "sample.agqa_test_questions=16",
             ]
         )
         == 0
@@ -65,8 +69,11 @@ def pipeline(tmp_path_factory):
 
 def test_prepare_writes_split_shards_and_stats(pipeline):
     stats = json.loads((pipeline / "prepare.json").read_text())
-    assert set(stats) == {"train", "val", "test", *NOVEL}
-    assert stats["train"]["questions"] == 40 and stats["val"]["questions"] == 20 and stats["test"]["questions"] == 20
+    assert set(stats) == {"train", "val", "test", "test_agqa", *NOVEL}
+    # train and val mix the STAR-format sample with the AGQA-format one in data/agqa; test is STAR's alone
+    assert (stats["train"]["source"], stats["val"]["source"]) == ("train + agqa/train", "val + agqa/train")
+    agqa_train = stats["train"]["questions"] + stats["val"]["questions"] - 40
+    assert 0 < agqa_train <= 32 and stats["test"]["questions"] == 20 and stats["test_agqa"]["questions"] == 16
     assert stats["test_novel_objects"]["questions"] == stats["test_novel_verbs"]["questions"] == 8
     assert stats["test_novel_objects"]["max_graphs_cap"] is None  # test splits are never capped
     assert stats["train"]["duplicate_frames"] > 0 and stats["train"]["max_graphs_cap"] == 60
@@ -96,7 +103,7 @@ def assert_disjoint(members):
 
 def test_the_splits_share_no_video_and_no_question(pipeline):
     members = split_members(pipeline / "shards")
-    assert set(members) == {"train", "val", "test", *NOVEL}
+    assert set(members) == {"train", "val", "test", "test_agqa", *NOVEL}
     assert_disjoint(members)
 
 
@@ -104,6 +111,7 @@ def test_val_can_be_a_video_level_share_of_the_raw_train_split(pipeline, tmp_pat
     """STAR's and AGQA's layout: val carved from train by video, test from another raw split."""
     out = tmp_path / "shards"
     argv = ["prepare", "-S", "prepare.splits={train: train, val: train, test: val}", "-S", "prepare.val_fraction=0.3"]
+    argv += ["-S", "prepare.also={}"]
     assert main([*argv, "--raw", str(pipeline / "data"), "--out", str(out), "--metrics", str(tmp_path / "p.json")]) == 0
     members = split_members(out)
     assert_disjoint(members)
@@ -125,7 +133,7 @@ def test_embed_encodes_each_distinct_string_once(pipeline):
 
 
 def test_inspect_prints_every_episode_after_preprocessing(pipeline, capsys):
-    assert main(["inspect", str(pipeline / "shards" / "val"), "--format", "jsonl"]) == 0
+    assert main(["inspect", str(pipeline / "shards" / "test"), "--format", "jsonl"]) == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert sum(len(e["qa"]) for e in lines) == 20
     episode = lines[0]
@@ -151,6 +159,8 @@ def test_bad_raw_input_exits_non_zero_naming_the_file_and_writes_nothing(tmp_pat
                 "prepare.dataset=star",
                 "-S",
                 "prepare.splits={train: train}",
+                "-S",
+                "prepare.also={}",
                 "--raw",
                 str(root),
                 "--out",

@@ -37,12 +37,24 @@ class SampleParams:
     test_questions: int
     novel_questions: int
     questions_per_type: int
+    agqa_train_questions: int
+    agqa_test_questions: int
+    agqa_questions_per_video: int
+
+
+@dataclass
+class DatasetParams:
+    dataset: str
+    splits: dict[str, str]
+
+    CHOICES: ClassVar[dict[str, str]] = {"dataset": "dygenc.data.readers:READERS"}
 
 
 @dataclass
 class PrepareParams:
     dataset: str
     splits: dict[str, str]
+    also: dict[str, DatasetParams]
     val_fraction: float
     max_graphs: int | None
     capped_splits: list[str]
@@ -328,6 +340,8 @@ def _convert(value: Any, annotation: Any, name: str) -> Any:
     if origin is dict:
         if not isinstance(value, dict):
             raise ParamsError(f"{name} must be a mapping, got {value!r}")
+        if args and args[1] is not str:
+            return {str(k): _convert(v, args[1], f"{name}.{k}") for k, v in value.items()}
         return {str(k): str(v) for k, v in value.items()}
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):

@@ -1,5 +1,6 @@
-"""``dygenc sample DIR``: the embedded STAR-format sample (``make sample`` runs it), or data in AGQA
-2.0's layout at any size (``--format agqa``)."""
+"""``dygenc sample DIR``: the embedded sample (``make sample`` runs it): STAR-format questions in
+``DIR`` and AGQA-format questions over the same world in ``DIR/agqa``; or data in AGQA 2.0's layout
+alone, at any size and AGQA's density of questions per video (``--format agqa``)."""
 
 from __future__ import annotations
 
@@ -50,7 +51,21 @@ def main(args: argparse.Namespace, params: Params) -> None:
 
         written = write_agqa_sample(args.dir, cfg.seed, sizes)
     else:
+        from dygenc.sample.agqa import write_agqa_sample
         from dygenc.sample.star import write_sample
 
-        written = write_sample(args.dir, cfg.seed, sizes, cfg.questions_per_type)
+        taken: set[str] = set()  # video ids: none in both datasets
+        written = write_sample(args.dir, cfg.seed, sizes, cfg.questions_per_type, taken)
+        agqa = {"train": cfg.agqa_train_questions, "test": cfg.agqa_test_questions}
+        if any(agqa.values()):
+            mixed = write_agqa_sample(
+                args.dir / "agqa",
+                cfg.seed,
+                agqa,
+                cfg.agqa_questions_per_video,
+                taken,
+                reworded=True,
+                novel_phrasing=True,
+            )
+            print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in mixed.items())} to {args.dir / 'agqa'}")
     print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in written.items())} to {args.dir}")

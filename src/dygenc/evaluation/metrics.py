@@ -112,8 +112,15 @@ def is_agqa(records: list[dict]) -> bool:
 
 
 def accuracy_by_type(records: list[dict], key: str = "correct") -> dict:
-    """The dataset's own table of one metric: STAR types, or AGQA categories."""
-    return agqa_table(records, key) if is_agqa(records) else star_table(records, key)
+    """The dataset's own table of one metric: STAR types, or AGQA categories; a split that mixes
+    the two (a validation split of several datasets) has both tables and the mean over all."""
+    agqa = [r for r in records if (r.get("categories") or {}).get("global")]
+    if not agqa:
+        return star_table(records, key)
+    if len(agqa) == len(records):
+        return agqa_table(records, key)
+    star = [r for r in records if not (r.get("categories") or {}).get("global")]
+    return {"star": star_table(star, key), "agqa": agqa_table(agqa, key), "all": mean_of(records, key)}
 
 
 def metric_means(records: list[dict]) -> dict[str, float]:

@@ -16,7 +16,8 @@ def type_table(by_type: dict) -> dict[str, float]:
 def headline(result: dict, train: dict, eval_seconds: float) -> dict:
     """The figures a terminal shows at a glance, on the reported split (test): accuracy,
     multiple-choice accuracy, accuracy with another episode's graphs, accuracy per question type,
-    the open-vocabulary test splits' accuracy, compression, and time. Short names: `dvc metrics
+    the open-vocabulary test splits' accuracy, the AGQA-format test split's (all, binary, open, and
+    binary with another episode's graphs), compression, and time. Short names: `dvc metrics
     show` prints one column each."""
     split = result[result["split"]]
     m = split["metrics"]
@@ -25,12 +26,23 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
         for short, name in (("novel_obj", "test_novel_objects"), ("novel_verb", "test_novel_verbs"))
         if name in result
     }
+    agqa = {}
+    if "test_agqa" in result:
+        by_type = result["test_agqa"]["by_type"]["accuracy"]
+        binary = result["test_agqa"]["shuffled_graphs"]["by_type"]["accuracy"]["ans_type"].get("binary")
+        agqa = {
+            "agqa": by_type["all"],
+            "agqa_bin": by_type["ans_type"].get("binary"),
+            "agqa_open": by_type["ans_type"].get("open"),
+            "agqa_shuf_bin": binary,
+        }
     return {
         "accuracy": m["accuracy"],
         "mc_acc": m.get("multiple_choice_accuracy"),
         "shuffled": split["shuffled_graphs"]["metrics"]["accuracy"],
         **type_table(split["by_type"]["accuracy"]),
         **novel,
+        **agqa,
         "compression": split["compression"],
         "train_s": train.get("train_seconds"),
         "eval_s": round(eval_seconds, 1),

@@ -31,7 +31,7 @@ Scene-graph vertices, as in AGQA's pickles (links are the vertex dicts themselve
 Questions follow AGQA's templates (:data:`TEMPLATES`) with its reasoning (``global``), semantic,
 structural and answer-type categories. Each answer is computed from the frames' relations, only
 over the frames the question's ``sg_grounding`` names (``"X-X"``: the whole video), and answers are
-balanced: yes / no half each, open answers spread evenly over the candidates a video offers.
+balanced: yes / no (or before / after) half each, open answers spread evenly over the candidates a video offers.
 Questions about a few held-out relation-object compositions (:data:`NOVEL_COMPOSITIONS`) are
 asked only in the test split, marked ``novel_comp: 1``.
 
@@ -44,6 +44,7 @@ contiguous in the file.
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import json
 import pickle
@@ -57,9 +58,11 @@ from pathlib import Path
 from typing import IO, Any
 
 from dygenc.io import atomic_dir
+from dygenc.sample.phrasing import reword
 from dygenc.sample.world import (
     ACTIONS,
     CONTACT,
+    OBJECT_VERBS,
     OBJECTS,
     VERB_FORMS,
     VERB_OBJECTS,
@@ -425,6 +428,10 @@ TEMPLATES = (
     Template("act_longer_verify", ("duration-comparison",), "action", "compare", True, 5, 0.04),
     Template("rel_what_time", ("rel-act", "sequencing"), "relation", "query", False, 4, 0.05),
     Template("rel_while_verify", ("rel-act", "exists"), "relation", "verify", True, 3, 0.04),
+    # the order of two actions, an action first / last, and which of an object's actions it was
+    Template("act_order_choose", ("action-recognition", "sequencing"), "action", "compare", True, 4, 0.08),
+    Template("act_first_verify", ("action-recognition", "superlative"), "action", "verify", True, 3, 0.05),
+    Template("act_or_choose", ("action-recognition",), "action", "choose", False, 3, 0.05),
 )
 _TEMPLATE = {t.name: t for t in TEMPLATES}
 
@@ -747,6 +754,47 @@ class VideoQuestions:
         program = f"Query(actions, {which.title()}(Iterate(video, actions)))"
         return Rendered(text, program, which, self._whole(text, {}))
 
+    def _c_act_order_choose(self):
+        for a in self.unique:
+            for b in self.unique:
+                if a.action != b.action and (a.last < b.first or b.last < a.first):
+                    yield ("Before" if a.last < b.first else "After"), (a, b)
+
+    def _r_act_order_choose(self, a, b):
+        done = f"{VERB_FORMS[a.action.verb][0]} the {NAME[a.action.obj]}"
+        text = f"Did they {done} before or after {named_action(b.action)}?"
+        program = f"Compare(Before({a.vertex_id}, {b.vertex_id}), before, after)"
+        grounding = self._whole(text, {done: [a.vertex_id], named_action(b.action): [b.vertex_id]})
+        return Rendered(text, program, f"{ACTION_ID[a.action]}-{ACTION_ID[b.action]}", grounding)
+
+    def _c_act_first_verify(self):
+        actions = self.video.actions
+        if len(actions) >= 2:
+            for span in self.unique:
+                yield _yes_no(span is actions[0]), (span, "first")
+                yield _yes_no(span is actions[-1]), (span, "last")
+
+    def _r_act_first_verify(self, span, which):
+        text = f"Were they {named_action(span.action)} {which}?"
+        program = f"Equals({which.title()}(Iterate(video, actions)), {span.vertex_id})"
+        return Rendered(text, program, f"{which}-{ACTION_ID[span.action]}", self._whole(text, {}))
+
+    def _c_act_or_choose(self):
+        performed = {s.action for s in self.video.actions}
+        for span in self.unique:
+            obj = span.action.obj
+            for verb in OBJECT_VERBS[obj]:
+                if Action(verb, obj) not in performed:
+                    answer = f"{VERB_FORMS[span.action.verb][1]} the {NAME[obj]}"
+                    yield answer, (obj, span.action.verb, verb, span)
+                    yield answer, (obj, verb, span.action.verb, span)
+
+    def _r_act_or_choose(self, obj, first, second, span):
+        text = f"Did they {VERB_FORMS[first][0]} the {NAME[obj]} or {it_phrase(second)}?"
+        program = f"Choose(Exists({span.vertex_id}, video), {VERB_ID[first]}, {VERB_ID[second]})"
+        grounding = self._whole(text, {f"the {NAME[obj]}": self.object_ids(obj, self.all)})
+        return Rendered(text, program, f"{OBJECT_ID[obj]}-{VERB_ID[first]}-{VERB_ID[second]}", grounding)
+
     def _durations(self):
         # an action still going when the video ends has no visible end: its length is not asked
         ended = [s for s in self.unique if s.last + 1 < len(self.video.frame_ids)]
@@ -851,6 +899,15 @@ def _both_orders(answer: str, key: str, a: Any, b: Any) -> Iterator[tuple[str, t
     yield answer, (key, b, a)
 
 
+# verbs whose particle goes after "it": "put it down", not "put down it"
+_PARTICLE_VERBS = {"put": "put it down", "tidy": "tidy it up", "turn": "turn it on"}
+
+
+def it_phrase(verb: str) -> str:
+    """The verb's base form acting on "it": "open it", "sit on it", "put it down"."""
+    return _PARTICLE_VERBS.get(verb, f"{VERB_FORMS[verb][0]} it")
+
+
 def _yes_no(value: bool) -> str:
     return "Yes" if value else "No"
 
@@ -873,31 +930,43 @@ def _span(text: str, fragment: str, ids: list[str]) -> dict[str, list[str]]:
     return {f"{start}-{start + len(fragment)}": ids}
 
 
-def allocate(quota: int, capacity: dict[str, int]) -> dict[str, int]:
+def allocate(quota: int, capacity: dict[str, int], rng: random.Random) -> dict[str, int]:
     """Questions per template: shares by weight, each capped by what the video offers, the rest
-    going to the templates that still have candidates."""
+    going to the templates that still have candidates. Each template's turn starts at a random
+    offset, so that a video with a small quota still draws any template, in proportion to its
+    weight over many videos."""
     counts = dict.fromkeys(capacity, 0)
-    heap = [(1 / _TEMPLATE[name].weight, i, name) for i, name in enumerate(capacity) if capacity[name] > 0]
+    heap = [(rng.random() / _TEMPLATE[name].weight, i, name) for i, name in enumerate(capacity) if capacity[name] > 0]
     heapq.heapify(heap)
     for _ in range(quota):
         if not heap:
             break
-        _, i, name = heapq.heappop(heap)
+        priority, i, name = heapq.heappop(heap)
         counts[name] += 1
         if counts[name] < capacity[name]:
-            heapq.heappush(heap, ((counts[name] + 1) / _TEMPLATE[name].weight, i, name))
+            heapq.heappush(heap, (priority + 1 / _TEMPLATE[name].weight, i, name))
     return counts
 
 
+BINARY_ANSWERS = (("Yes", "No"), ("Before", "After"))
+
+
+def _binary_pair(candidates: list[tuple[str, tuple]]) -> tuple[str, str]:
+    """The two answers of a binary template's candidates: yes / no, or before / after."""
+    answers = {answer for answer, _ in candidates}
+    return next((pair for pair in BINARY_ANSWERS if answers & set(pair)), BINARY_ANSWERS[0])
+
+
 def pick(candidates: list[tuple[str, tuple]], count: int, binary: bool, rng: random.Random) -> list[tuple[str, tuple]]:
-    """``count`` candidates: yes / no in halves for binary templates, open answers spread evenly."""
+    """``count`` candidates: the two answers in halves for binary templates, open answers spread
+    evenly."""
     by_answer: dict[str, list[tuple[str, tuple]]] = defaultdict(list)
     for candidate in candidates:
         by_answer[candidate[0]].append(candidate)
     if binary:
-        yes, no = by_answer.get("Yes", []), by_answer.get("No", [])
-        n_yes = count // 2 + (count % 2 if rng.random() < 0.5 else 0)
-        return rng.sample(yes, n_yes) + rng.sample(no, count - n_yes)
+        first, second = (by_answer.get(a, []) for a in _binary_pair(candidates))
+        n_first = count // 2 + (count % 2 if rng.random() < 0.5 else 0)
+        return rng.sample(first, n_first) + rng.sample(second, count - n_first)
     groups = [rng.sample(group, len(group)) for _, group in sorted(by_answer.items())]
     rng.shuffle(groups)
     chosen: list[tuple[str, tuple]] = []
@@ -911,8 +980,9 @@ def pick(candidates: list[tuple[str, tuple]], count: int, binary: bool, rng: ran
 def capacity_of(candidates: list[tuple[str, tuple]], binary: bool) -> int:
     if not binary:
         return len(candidates)
-    yes = sum(answer == "Yes" for answer, _ in candidates)
-    return 2 * min(yes, len(candidates) - yes)
+    answer_first = _binary_pair(candidates)[0]
+    first = sum(answer == answer_first for answer, _ in candidates)
+    return 2 * min(first, len(candidates) - first)
 
 
 def video_questions(video: Video, split: str, quota: int, rng: random.Random) -> list[dict] | None:
@@ -923,7 +993,7 @@ def video_questions(video: Video, split: str, quota: int, rng: random.Random) ->
     if sum(capacity.values()) < quota:
         return None
     records = []
-    for name, count in allocate(quota, capacity).items():
+    for name, count in allocate(quota, capacity, rng).items():
         template = _TEMPLATE[name]
         for answer, args in pick(pools[name], count, template.binary, rng):
             rendered = maker.render(name, args)
@@ -1032,14 +1102,20 @@ def split_videos(split: str, questions: int) -> int:
 
 
 def generate_split(
-    split: str, questions: int, seed: int, video_ids: random.Random, taken: set[str]
+    split: str,
+    questions: int,
+    seed: int,
+    video_ids: random.Random,
+    taken: set[str],
+    questions_per_video: int | None = None,
 ) -> Iterator[tuple[str, dict, list[dict]]]:
-    """(video id, scene graph, question records) per video of one split, in order.
+    """(video id, scene graph, question records) per video of one split, in order: AGQA 2.0's
+    questions per video, or ``questions_per_video``.
 
     Each video has its own random stream (seeded by ``seed``, the split and its index), so a
     video's content does not depend on the ones before it.
     """
-    videos = split_videos(split, questions)
+    videos = split_videos(split, questions) if questions_per_video is None else -(-questions // questions_per_video)
     for index in range(videos):
         quota = questions // videos + (1 if index < questions % videos else 0)
         rng = random.Random(f"{seed}/{split}/{index}")
@@ -1052,45 +1128,97 @@ def generate_split(
         yield video_id, scene_graph(video, split, rng), records
 
 
-def write_split(out: Path, split: str, questions: int, seed: int, video_ids: random.Random, taken: set[str]) -> int:
-    """Writes one split's question file and scene-graph pickle under ``out``; returns the questions."""
+NOVEL_PHRASING = "novel_phrasing"  # the test questions again, in held-out wordings
+
+
+def write_split(
+    out: Path,
+    split: str,
+    questions: int,
+    seed: int,
+    video_ids: random.Random,
+    taken: set[str],
+    questions_per_video: int | None = None,
+    reworded: bool = False,
+    novel_phrasing: bool = False,
+) -> int:
+    """Writes one split's question file and scene-graph pickle under ``out``; returns the questions.
+    ``reworded``: each question in trained wordings drawn at random (:mod:`dygenc.sample.phrasing`)
+    instead of its template's own; ``novel_phrasing``: also the split ``novel_phrasing``, the same
+    questions about the same videos in held-out wordings (ids ``novel_phrasing`` + the question's
+    number). Both draw from their own random streams, so the records are the same either way, but
+    for the question text (``sg_grounding``'s character spans refer to the template's text)."""
     (out / "AGQA_balanced").mkdir(exist_ok=True)
     (out / "AGQA_scene_graphs").mkdir(exist_ok=True)
+    names = [split, NOVEL_PHRASING] if novel_phrasing else [split]
     shuffle = random.Random(f"{seed}/{split}/order")
     written = 0
-    with (
-        open(out / "AGQA_balanced" / f"{split}_balanced.txt", "w", encoding="utf-8") as qa_file,
-        open(out / "AGQA_scene_graphs" / f"AGQA_{split}_stsgs.pkl", "wb") as graph_file,
-    ):
-        qa, graphs = JsonObjectWriter(qa_file), PickledDictWriter(graph_file)
+    with contextlib.ExitStack() as files:
+        qa = {
+            n: JsonObjectWriter(
+                files.enter_context(open(out / "AGQA_balanced" / f"{n}_balanced.txt", "w", encoding="utf-8"))
+            )
+            for n in names
+        }
+        graphs = {
+            n: PickledDictWriter(files.enter_context(open(out / "AGQA_scene_graphs" / f"AGQA_{n}_stsgs.pkl", "wb")))
+            for n in names
+        }
         chunk: list[dict] = []
 
         def flush() -> None:
             nonlocal written
             shuffle.shuffle(chunk)
             for record in chunk:
-                qa.add(f"{split}{written:07d}", record)
+                text = record["question"]
+                if reworded:
+                    record = {**record, "question": reword(text, random.Random(f"{seed}/{split}/wording/{written}"))}
+                qa[split].add(f"{split}{written:07d}", record)
+                if novel_phrasing:
+                    held_out = reword(text, random.Random(f"{seed}/{NOVEL_PHRASING}/{written}"), held_out=True)
+                    qa[NOVEL_PHRASING].add(f"{NOVEL_PHRASING}{written:07d}", {**record, "question": held_out})
                 written += 1
             chunk.clear()
 
-        for index, (video_id, graph, records) in enumerate(generate_split(split, questions, seed, video_ids, taken)):
-            graphs.add(video_id, graph)
+        for index, (video_id, graph, records) in enumerate(
+            generate_split(split, questions, seed, video_ids, taken, questions_per_video)
+        ):
+            for name in names:
+                graphs[name].add(video_id, graph)
             chunk += records
             if (index + 1) % CHUNK_VIDEOS == 0:
                 flush()
         flush()
-        qa.close()
-        graphs.close()
+        for name in names:
+            qa[name].close()
+            graphs[name].close()
     return written
 
 
-def write_agqa_sample(out: str | Path, seed: int, split_sizes: dict[str, int]) -> dict[str, int]:
+def write_agqa_sample(
+    out: str | Path,
+    seed: int,
+    split_sizes: dict[str, int],
+    questions_per_video: int | None = None,
+    taken: set[str] | None = None,
+    reworded: bool = False,
+    novel_phrasing: bool = False,
+) -> dict[str, int]:
     """Writes an AGQA 2.0-format dataset into ``out`` (replaced atomically): ``split_sizes`` maps
-    ``train`` / ``test`` to their number of questions. Returns the questions written per split."""
+    ``train`` / ``test`` to their number of questions, asked at AGQA 2.0's questions per video or
+    ``questions_per_video``. ``taken``: video ids already used (by another dataset of the same
+    sample), never drawn again. ``reworded``: questions in trained wordings, not only their
+    templates' own; ``novel_phrasing``: the test split again in held-out wordings
+    (:func:`write_split`). Returns the questions written per split."""
     for split in split_sizes:
         split_videos(split, 0)  # an unknown split fails before anything is written
     video_ids = random.Random(f"{seed}/video-ids")
-    taken: set[str] = set()
+    taken = set() if taken is None else taken
     with atomic_dir(out) as tmp:
         (tmp / "ENG.txt").write_text(json.dumps(english(), indent=0), encoding="utf-8")
-        return {split: write_split(tmp, split, n, seed, video_ids, taken) for split, n in split_sizes.items()}
+        return {
+            split: write_split(
+                tmp, split, n, seed, video_ids, taken, questions_per_video, reworded, novel_phrasing and split == "test"
+            )
+            for split, n in split_sizes.items()
+        }

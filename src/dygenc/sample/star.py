@@ -470,7 +470,6 @@ def make_questions(scene: Scene, states: list[FrameState], rng: random.Random):
     return out
 
 
-
 def generate_split(
     n_questions: int,
     rng: random.Random,
@@ -532,13 +531,16 @@ def generate_split(
     return records
 
 
-def write_sample(out: str | Path, seed: int, split_sizes: dict[str, int], per_type: int = 2) -> dict[str, int]:
+def write_sample(
+    out: str | Path, seed: int, split_sizes: dict[str, int], per_type: int = 2, taken: set[str] | None = None
+) -> dict[str, int]:
     """Writes ``STAR_{split}.json`` and ``mapping_annotations/`` into ``out`` (replaced atomically);
     each episode gets at most ``per_type`` questions of each type. Every split draws from its own
     random stream (seeded by ``seed`` and its name), so adding a split changes none of the others.
-    The splits named in ``NOVEL_SPLITS`` rename their objects or verbs to held-out words."""
+    The splits named in ``NOVEL_SPLITS`` rename their objects or verbs to held-out words. The video
+    ids used are added to ``taken``, for a second dataset of the same sample."""
     writer = StarWriter()
-    taken: set[str] = set()
+    taken = set() if taken is None else taken
     numbers: Counter = Counter()
     sizes = {}
     with atomic_dir(out) as tmp:
