@@ -100,7 +100,7 @@ train:                          # stage 2: the whole model
   flip_pe_signs: true
   val_accuracy_questions: 64    # greedy accuracy on the first N validation questions at each validation
   val_max_new_tokens: 12
-  limit_train_batches: 0.25     # the share of the training split an epoch takes
+  limit_train_batches: 0.3      # the share of the training split an epoch takes
 
 runtime:                        # how and where the model stages run (align, train, evaluate, answering)
   accelerator: auto

@@ -99,7 +99,8 @@ def star_dir(tmp_path):
 
 @pytest.fixture(scope="session")
 def prepared(tmp_path_factory):
-    """A small embedded sample, prepared and embedded: {"root", "shards", "embeddings"}."""
+    """A small STAR-format sample, prepared and embedded: {"root", "shards", "embeddings"} (the
+    AGQA-format part and the mix are tests/test_cli.py's and test_readme.py's)."""
     from dygenc.cli import main
 
     root = tmp_path_factory.mktemp("prepared")
@@ -117,16 +118,14 @@ def prepared(tmp_path_factory):
                 "-S",
                 "sample.novel_questions=16",
                 "-S",
-                "sample.agqa_train_questions=48",
+                "sample.agqa_train_questions=0",
                 "-S",
-                "sample.agqa_test_questions=16",
+                "sample.agqa_test_questions=0",
             ]
         )
         == 0
     )
-    assert (
-        main(["prepare", "-S", "prepare.dataset=star", "--raw", str(root / "data"), "--out", str(root / "shards")]) == 0
-    )
+    assert main(["prepare", "-S", "prepare.also={}", "--raw", str(root / "data"), "--out", str(root / "shards")]) == 0
     assert main(["embed", "--shards", str(root / "shards"), "--out", str(root / "embeddings")]) == 0
     return {"root": root, "shards": root / "shards", "embeddings": root / "embeddings"}
 

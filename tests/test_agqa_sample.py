@@ -20,7 +20,8 @@ from dygenc.sample.agqa import (
     split_videos,
     write_agqa_sample,
 )
-from dygenc.sample.phrasing import held_out_forms
+from dygenc.sample.phrasing import held_out_forms, trained_forms
+from dygenc.sample.star import NOVEL_OBJECTS, NOVEL_VERB_FORMS, OBJECT_SYNONYMS, VERB_SYNONYMS
 
 FIELDS = [
     "question",
@@ -431,3 +432,11 @@ def test_questions_reworded_and_in_held_out_wordings_are_the_same_questions(agqa
         assert held_out.search(record["question"]) and {**record, "question": twin["question"]} == twin
     graphs = tmp_path / "worded" / "AGQA_scene_graphs"
     assert (graphs / f"AGQA_{NOVEL_PHRASING}_stsgs.pkl").read_bytes() == (graphs / "AGQA_test_stsgs.pkl").read_bytes()
+
+
+def test_no_trained_wording_uses_an_open_vocabulary_word():
+    """A wording that training questions use must not teach a word the open-vocabulary splits hold out."""
+    held = set(NOVEL_OBJECTS) | set(NOVEL_VERB_FORMS) | {w for ws in OBJECT_SYNONYMS.values() for w in ws}
+    held |= {w for ws in VERB_SYNONYMS.values() for w in ws}
+    pattern = re.compile(rf"\b(?:{_alternatives(held)})\b")
+    assert not [form for form in trained_forms() if pattern.search(form)]

@@ -1,3 +1,4 @@
+import itertools
 import json
 from pathlib import Path
 
@@ -69,11 +70,11 @@ def pipeline(tmp_path_factory):
 
 def test_prepare_writes_split_shards_and_stats(pipeline):
     stats = json.loads((pipeline / "prepare.json").read_text())
-    assert set(stats) == {"train", "val", "test", "test_agqa", *NOVEL}
+    assert set(stats) == {"train", "val", "test", "test_agqa", "test_novel_phrasing", *NOVEL}
     # train and val mix the STAR-format sample with the AGQA-format one in data/agqa; test is STAR's alone
     assert (stats["train"]["source"], stats["val"]["source"]) == ("train + agqa/train", "val + agqa/train")
-    agqa_train = stats["train"]["questions"] + stats["val"]["questions"] - 40
-    assert 0 < agqa_train <= 32 and stats["test"]["questions"] == 20 and stats["test_agqa"]["questions"] == 16
+    assert stats["train"]["questions"] + stats["val"]["questions"] == 40 + 20 + 32  # STAR's train and val, AGQA's train
+    assert stats["test"]["questions"] == 20 and stats["test_agqa"]["questions"] == 16
     assert stats["test_novel_objects"]["questions"] == stats["test_novel_verbs"]["questions"] == 8
     assert stats["test_novel_objects"]["max_graphs_cap"] is None  # test splits are never capped
     assert stats["train"]["duplicate_frames"] > 0 and stats["train"]["max_graphs_cap"] == 60
@@ -103,7 +104,10 @@ def assert_disjoint(members):
 
 def test_the_splits_share_no_video_and_no_question(pipeline):
     members = split_members(pipeline / "shards")
-    assert set(members) == {"train", "val", "test", "test_agqa", *NOVEL}
+    assert set(members) == {"train", "val", "test", "test_agqa", "test_novel_phrasing", *NOVEL}
+    # test_novel_phrasing asks test_agqa's questions about the same videos in held-out wordings
+    reworded = members.pop("test_novel_phrasing")
+    assert reworded[0] == members["test_agqa"][0] and len(reworded[1]) == len(members["test_agqa"][1])
     assert_disjoint(members)
 
 
@@ -218,3 +222,23 @@ def test_the_paper_profile_overlays_params_yaml():
     assert (paper.align.enabled, paper.model.projector, paper.model.gnn.pooling) == (False, "mlp", "mean")
     assert (paper.train.lr, paper.train.epochs, paper.train.patience, paper.model.graph_dim) == (2e-5, 5, 2, 384)
     assert paper.train.epochs > paper.train.patience  # early stopping can fire
+
+
+def test_a_split_fed_by_two_datasets_takes_their_episodes_in_turn(pipeline):
+    """train mixes the STAR-format sample and data/agqa from its first episodes on, not one after
+    the other (an epoch that reads a share of the split sees both)."""
+    from dygenc.data.shards import iter_episodes
+
+    first = [e for e, _ in itertools.islice(iter_episodes(pipeline / "shards" / "train"), 6)]
+    kinds = ["agqa" if e.questions[0].categories else "star" for e in first]
+    assert set(kinds) == {"star", "agqa"}  # one after the other would start with all of STAR's 8 episodes
+    index = json.loads((pipeline / "shards" / "train" / "index.json").read_text())
+    assert index["dataset"] == "star+agqa"
+
+
+def test_a_further_dataset_needs_its_folder(pipeline, tmp_path, capsys):
+    extra = "prepare.also={robot: {dataset: episodes, splits: {test_robot: test}}}"
+    argv = ["prepare", "-S", extra, "--raw", str(pipeline / "data"), "--out", str(tmp_path / "shards")]
+    assert main(argv) == 2
+    assert f"prepare.also.robot: no folder {pipeline / 'data' / 'robot'}" in capsys.readouterr().err
+    assert not (tmp_path / "shards").exists()

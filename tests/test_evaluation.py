@@ -202,9 +202,9 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
         test["llm_input_tokens"]["graph"] / test["llm_input_tokens"]["full_text"]
     )
     summary = json.loads((tmp_path / "metrics" / "summary.json").read_text())
-    assert summary["accuracy"] == test["metrics"]["accuracy"] and summary["compression"] == test["compression"]
+    assert summary["accuracy"] == test["metrics"]["accuracy"]
     assert summary["mc_acc"] == test["metrics"]["multiple_choice_accuracy"]
-    assert {"shuffled", "Interaction", "eval_s", "train_s"} <= set(summary)
+    assert {"shuffled", "eval_s", "train_s"} <= set(summary)
     assert summary["novel_obj"] == saved["test_novel_objects"]["metrics"]["accuracy"]
     assert summary["novel_verb"] == saved["test_novel_verbs"]["metrics"]["accuracy"]
 

@@ -14,39 +14,33 @@ def type_table(by_type: dict) -> dict[str, float]:
 
 
 def headline(result: dict, train: dict, eval_seconds: float) -> dict:
-    """The figures a terminal shows at a glance, on the reported split (test): accuracy,
-    multiple-choice accuracy, accuracy with another episode's graphs, accuracy per question type,
-    the open-vocabulary test splits' accuracy, the AGQA-format test split's (all, binary, open, and
-    binary with another episode's graphs), compression, and time. Short names: `dvc metrics
-    show` prints one column each."""
+    """The figures a terminal shows at a glance (short names: `dvc metrics show` prints one column
+    each): on the reported split (test) accuracy, multiple-choice accuracy and accuracy with another
+    episode's graphs; the open-vocabulary test splits' accuracy; on the AGQA-format test split
+    accuracy overall, binary, open and binary with another episode's graphs, and its questions in
+    held-out wordings; training and evaluation time. Per type figures and the compression stay in
+    ``metrics/eval.json``."""
     split = result[result["split"]]
-    m = split["metrics"]
-    novel = {
-        short: result[name]["metrics"]["accuracy"]
-        for short, name in (("novel_obj", "test_novel_objects"), ("novel_verb", "test_novel_verbs"))
-        if name in result
+    out = {
+        "accuracy": split["metrics"]["accuracy"],
+        "mc_acc": split["metrics"].get("multiple_choice_accuracy"),
+        "shuffled": split["shuffled_graphs"]["metrics"]["accuracy"],
     }
-    agqa = {}
+    for short, name in (("novel_obj", "test_novel_objects"), ("novel_verb", "test_novel_verbs")):
+        if name in result:
+            out[short] = result[name]["metrics"]["accuracy"]
     if "test_agqa" in result:
         by_type = result["test_agqa"]["by_type"]["accuracy"]
-        binary = result["test_agqa"]["shuffled_graphs"]["by_type"]["accuracy"]["ans_type"].get("binary")
-        agqa = {
+        shuffled = result["test_agqa"]["shuffled_graphs"]["by_type"]["accuracy"]
+        out |= {
             "agqa": by_type["all"],
             "agqa_bin": by_type["ans_type"].get("binary"),
             "agqa_open": by_type["ans_type"].get("open"),
-            "agqa_shuf_bin": binary,
+            "agqa_shuf": shuffled["ans_type"].get("binary"),
         }
-    return {
-        "accuracy": m["accuracy"],
-        "mc_acc": m.get("multiple_choice_accuracy"),
-        "shuffled": split["shuffled_graphs"]["metrics"]["accuracy"],
-        **type_table(split["by_type"]["accuracy"]),
-        **novel,
-        **agqa,
-        "compression": split["compression"],
-        "train_s": train.get("train_seconds"),
-        "eval_s": round(eval_seconds, 1),
-    }
+    if "test_novel_phrasing" in result:
+        out["reworded"] = result["test_novel_phrasing"]["metrics"]["accuracy"]
+    return out | {"train_s": train.get("train_seconds"), "eval_s": round(eval_seconds, 1)}
 
 
 def mlflow_metrics(result: dict) -> dict[str, float]:

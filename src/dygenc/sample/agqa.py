@@ -62,6 +62,7 @@ from dygenc.sample.phrasing import reword
 from dygenc.sample.world import (
     ACTIONS,
     CONTACT,
+    GERUND,
     OBJECT_VERBS,
     OBJECTS,
     VERB_FORMS,
@@ -106,25 +107,6 @@ VERB_ID = {verb: f"v{i:03d}" for i, verb in enumerate(VERBS)}
 ACTION_ID = {action: f"c{i:03d}" for i, action in enumerate(ACTIONS)}
 NAME = {obj: obj.split("/")[0] for obj in OBJECTS}  # AGQA's short English: "cup/glass/bottle" -> "cup"
 PLURAL = {"clothes", "groceries", "hands"}
-GERUND = {
-    "close": "closing",
-    "drink": "drinking from",
-    "eat": "eating",
-    "grasp": "grasping onto",
-    "hold": "holding",
-    "lie": "lying on",
-    "open": "opening",
-    "put": "putting down",
-    "sit": "sitting on",
-    "stand": "standing on",
-    "take": "taking",
-    "throw": "throwing",
-    "tidy": "tidying up",
-    "turn": "turning on",
-    "walk": "walking through",
-    "wash": "washing",
-    "watch": "watching",
-}
 # relations questions ask about: (base form, participle); "contact" is any contact but not_contacting
 REL_FORMS = {
     "contact": ("contact", "contacting"),

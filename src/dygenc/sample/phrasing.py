@@ -3,7 +3,8 @@
 A template renders one canonical text ("Did they take the cup after opening the door?"); each
 :class:`Rule` here finds a phrase in it and offers other words for it: the subject (*they* / *the
 person* / *someone*), verbs (*taking* / *picking up* / *grabbing*), connectives (*right after* /
-*immediately after*, *first* / *at first*). Every rule keeps some of its forms *held out*: training
+*immediately after*, *first* / *at first*), an action as a gerund or a clause (*after taking the
+cup* / *after they took the cup*). Every rule keeps some of its forms *held out*: training
 and test questions are worded with the trained forms only, and the ``novel_phrasing`` split asks the
 test questions again with a held-out form wherever a rule has one, so the accuracy lost there is
 what a new wording costs.
@@ -15,11 +16,13 @@ import random
 import re
 from dataclasses import dataclass
 
+from dygenc.sample.world import GERUND, VERB_FORMS
+
 
 @dataclass(frozen=True)
 class Rule:
     """A phrase (a regular expression) and the words that may stand for it: ``trained[0]`` is the
-    canonical form."""
+    canonical form; a form may name the pattern's groups (``{w}``)."""
 
     pattern: str
     trained: tuple[str, ...]
@@ -46,23 +49,27 @@ SUBJECT_PLACES = (
     (r"\bthey were\b", "{subject} {be}"),
 )
 
-RULES = (
+# "after taking the cup" / "after they took the cup": an action named by its gerund or as a clause
+CLAUSES = tuple(
+    Rule(rf"\b(?P<w>before|after) {gerund}\b", (f"{{w}} {gerund}", f"{{w}} they {VERB_FORMS[verb][1]}"))
+    for verb, gerund in GERUND.items()
+)
+
+RULES = CLAUSES + (
     # verbs, each form keeps its gerund / base pair: a question names one lemma once or twice
     Rule(r"\btaking\b", ("taking", "picking up"), ("grabbing",)),
     Rule(r"\btake\b", ("take", "pick up"), ("grab",)),
-    Rule(r"\bputting down\b", ("putting down", "setting down"), ("placing",)),
-    Rule(r"\bput down\b", ("put down", "set down"), ("place",)),
+    Rule(r"\bputting down\b", ("putting down", "laying down"), ("placing",)),
+    Rule(r"\bput down\b", ("put down", "lay down"), ("place",)),
     Rule(r"\bclosing\b", ("closing",), ("shutting",)),
     Rule(r"\bclose\b", ("close",), ("shut",)),
     Rule(r"\bturning on\b", ("turning on",), ("switching on",)),
     Rule(r"\bturn on\b", ("turn on",), ("switch on",)),
-    Rule(r"\bthrowing\b", ("throwing", "tossing")),
-    Rule(r"\bthrow\b", ("throw", "toss")),
     Rule(r"\bholding\b", ("holding",), ("carrying",)),
     Rule(r"\bhold\b", ("hold",), ("carry",)),
     # connectives
-    Rule(r"\bright after\b", ("right after", "immediately after"), ("directly after",)),
-    Rule(r"\bjust before\b", ("just before", "right before"), ("immediately before",)),
+    Rule(r"\bright after\b", ("right after", "immediately after", "after"), ("directly after",)),
+    Rule(r"\bjust before\b", ("just before", "right before", "before"), ("immediately before",)),
     Rule(r" first\?$", (" first?", " at first?"), (" to begin with?",)),
     Rule(r" last\?$", (" last?", " at the end?"), (" in the end?",)),
     Rule(r"\bfor longer\b", ("for longer", "for a longer time"), ("for more time",)),
@@ -79,7 +86,7 @@ def reword(text: str, rng: random.Random, held_out: bool = False) -> str:
         if re.search(rule.pattern, out):
             forms = rule.held_out if held_out and rule.held_out else rule.trained
             form = rng.choice(forms)
-            out = re.sub(rule.pattern, lambda _m, f=form: f, out)
+            out = re.sub(rule.pattern, lambda m, f=form: f.format(**m.groupdict()), out)
     if subject is not None:
         for pattern, form in SUBJECT_PLACES:
             filled = form.format(subject=subject.name, be=subject.be, Be=subject.be.capitalize())
@@ -95,3 +102,10 @@ def held_out_forms() -> list[str]:
     """Every held-out wording (a subject or a rule's form): no training question holds one."""
     forms = [s.name for s in SUBJECTS_HELD_OUT] + [f.strip(" ?") for rule in RULES for f in rule.held_out]
     return sorted(set(forms))
+
+
+def trained_forms() -> list[str]:
+    """Every wording training questions may use (the open-vocabulary splits' held-out words are
+    none of them: a test checks)."""
+    forms = [s.name for s in SUBJECTS_TRAINED] + [f.strip(" ?") for rule in RULES for f in rule.trained]
+    return sorted({f.replace("{w} ", "") for f in forms})

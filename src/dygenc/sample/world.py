@@ -95,6 +95,25 @@ VERB_FORMS = {
     "watch": ("watch", "watched", "watched", "watch a {}"),
 }
 VERBS = tuple(VERB_FORMS)
+GERUND = {
+    "close": "closing",
+    "drink": "drinking from",
+    "eat": "eating",
+    "grasp": "grasping onto",
+    "hold": "holding",
+    "lie": "lying on",
+    "open": "opening",
+    "put": "putting down",
+    "sit": "sitting on",
+    "stand": "standing on",
+    "take": "taking",
+    "throw": "throwing",
+    "tidy": "tidying up",
+    "turn": "turning on",
+    "walk": "walking through",
+    "wash": "washing",
+    "watch": "watching",
+}
 PORTABLE = (
     "broom",
     "picture",
