@@ -17,7 +17,7 @@ from dygenc.cli import main
 from dygenc.params import Params, ParamsError, load_params, to_dict
 
 PROJECT_PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
-GRID_CHOICES = "choose one of: temporal, query_tokens, components, learning, profiles, open_vocabulary"
+GRID_CHOICES = "choose one of: temporal, query_tokens, components, learning, profiles, open_vocabulary, wording"
 TABLE_HEADER = "| Setup | Interaction | Sequence | Prediction | Feasibility | Avg. | Shuffled | Compr. | Train s |"
 
 
@@ -87,6 +87,13 @@ OPEN_VOCABULARY_METRICS = {
     "eval/llm_input_tokens": 31.25,
     "eval/compression": 0.0312,
 }
+WORDING_METRICS = {
+    "eval/accuracy": 0.8,
+    "eval/test_agqa/accuracy": 0.75,
+    "eval/test_agqa/accuracy_by_type_ans_type_binary": 0.9,
+    "eval/test_agqa/accuracy_by_type_ans_type_open": 0.6,
+    "eval/test_novel_phrasing/accuracy": 0.7,
+}
 
 
 @pytest.fixture(scope="module")
@@ -106,6 +113,7 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> dict:
     log_run(client, experiment, 5_000, train_tags("temporal", "rope", stage="align"), {"eval/accuracy": 0.9})
     log_run(client, experiment, 6_000, train_tags("query_tokens", "k1"), {"eval/accuracy": 0.8})
     log_run(client, experiment, 7_000, train_tags("open_vocabulary", "translation"), OPEN_VOCABULARY_METRICS)
+    log_run(client, experiment, 8_000, train_tags("wording", "lighter LoRA"), WORDING_METRICS)
     return {"uri": uri, "params": write_params(tmp_path, uri), "rope": rope, "te": te}
 
 
@@ -144,6 +152,17 @@ def test_open_vocabulary_table_shows_each_split_and_the_llm_tokens(store, capsys
         "| Setup | In-vocab test | Novel objects | Novel verbs | LLM tokens | Compr. |",
         "|---|---|---|---|---|---|",
         "| translation | 0.71 | 0.64 | 0.50 | 31.2 | 0.031x |",
+    ]
+
+
+def test_wording_table_shows_what_a_new_wording_costs(store, capsys):
+    assert main(["--params", str(store["params"]), "grid", "table", "wording"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "**Grid wording (3 variants)**",
+        "",
+        "| Setup | STAR test | AGQA test | binary | open | new wordings | cost |",
+        "|---|---|---|---|---|---|---|",
+        "| lighter LoRA | 0.80 | 0.75 | 0.90 | 0.60 | 0.70 | 0.05 |",
     ]
 
 
@@ -192,6 +211,7 @@ def test_grids_hold_the_papers_variants():
             "translation",
             "translation + pointer + action",
         ],
+        "wording": ["default", "question-agnostic queries", "lighter LoRA"],
     }
     paper = variant_params(load_params(PROJECT_PARAMS), GRIDS["profiles"]["paper"])
     assert (paper.align.enabled, paper.model.qformer.question_aware, paper.model.gnn.pooling) == (False, False, "mean")

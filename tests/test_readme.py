@@ -164,8 +164,8 @@ def test_serve_and_the_readme_curl_request(reproduced):
 
 
 def test_the_results_table_is_the_committed_headline(tmp_path):
-    """tools/readme_results.py --check passes on the committed README and summary, and fails once the
-    summary says anything else."""
+    """tools/readme_results.py --check passes on the committed README, summary and evaluation, and
+    fails once either says anything else."""
     script = [sys.executable, str(ROOT / "tools" / "readme_results.py"), "--check"]
     checked = subprocess.run(script, capture_output=True, text=True)
     assert checked.returncode == 0, checked.stdout
@@ -175,4 +175,10 @@ def test_the_results_table_is_the_committed_headline(tmp_path):
     drifted = tmp_path / "summary.json"
     drifted.write_text(json.dumps({**summary, "mc_acc": summary["mc_acc"] - 0.1}))
     changed = subprocess.run([*script, "--summary", str(drifted)], capture_output=True, text=True)
+    assert changed.returncode == 1 and "differs" in changed.stdout
+    evaluation = json.loads((ROOT / "metrics" / "eval.json").read_text())
+    evaluation["test_agqa"]["by_type"]["accuracy"]["ans_type"]["open"] += 0.1
+    drifted = tmp_path / "eval.json"
+    drifted.write_text(json.dumps(evaluation))
+    changed = subprocess.run([*script, "--eval", str(drifted)], capture_output=True, text=True)
     assert changed.returncode == 1 and "differs" in changed.stdout

@@ -1,6 +1,6 @@
-"""The README's results table, written from metrics/summary.json (the headline of the committed
-`make demo`) and metrics/eval.json (accuracy per STAR type, the compression), so that the table and
-the committed results cannot drift apart.
+"""The README's results tables, written from metrics/summary.json (the headline of the committed
+`make demo`) and metrics/eval.json (accuracy per STAR type, the compression, AGQA's categories), so
+that the tables and the committed results cannot drift apart.
 
     .venv/bin/python tools/readme_results.py           # rewrite the table in README.md
     .venv/bin/python tools/readme_results.py --check   # exit 1 if README.md's table differs
@@ -16,6 +16,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 BEGIN = "<!-- results: written by tools/readme_results.py from metrics/summary.json and eval.json -->"
 END = "<!-- end of results -->"
+AGQA_BEGIN = "<!-- AGQA results: written by tools/readme_results.py from metrics/eval.json -->"
+AGQA_END = "<!-- end of AGQA results -->"
 # the headline's keys, in the order the table shows them
 FIGURES = {
     "accuracy": "accuracy (open-ended answers, the benchmarks' rule)",
@@ -30,6 +32,24 @@ FIGURES = {
     "reworded": "the AGQA-format test questions in wordings no training question has (`test_novel_phrasing`)",
 }
 TIMES = {"train_s": "stage-2 training time", "eval_s": "evaluation time, every split"}
+# AGQA's reasoning categories as the paper's Table V names them, then binary, open and all
+AGQA_COLUMNS = {
+    "obj-rel": "Obj.-Rel.",
+    "rel-act": "Rel.-Act.",
+    "obj-act": "Obj.-Act.",
+    "superlative": "Sup.",
+    "sequencing": "Seq.",
+    "exists": "E.",
+    "duration-comparison": "Dur.",
+    "action-recognition": "Act.-Rec.",
+    "binary": "B.",
+    "open": "O.",
+    "all": "A.",
+}
+PAPER_AGQA = (
+    "DyGEnc, Llama-3.2-3B, AGQA 2.0's test split (the paper's Table V)",
+    (0.77, 0.53, 0.55, 0.58, 0.53, 0.70, 0.49, 0.38, 0.63, 0.83, 0.73),
+)
 
 
 def table(summary: dict, evaluation: dict) -> str:
@@ -46,13 +66,34 @@ def table(summary: dict, evaluation: dict) -> str:
     return "\n".join(["| test split | |", "|---|---|", *(f"| {name} | {value} |" for name, value in rows)])
 
 
+def agqa_table(evaluation: dict) -> str:
+    """The paper's AGQA row beside the demo's AGQA-format test splits, per reasoning category."""
+    rows = [(PAPER_AGQA[0], [f"{v:.2f}" for v in PAPER_AGQA[1]])]
+    for split, name in (
+        ("test_agqa", "this demo, `test_agqa`"),
+        ("test_novel_phrasing", "this demo, `test_novel_phrasing`"),
+    ):
+        if split in evaluation:
+            by_type = evaluation[split]["by_type"]["accuracy"]
+            values = {**by_type["global"], **by_type["ans_type"], "all": by_type["all"]}
+            rows.append((name, [f"{values[c]:.2f}" if c in values else "–" for c in AGQA_COLUMNS]))
+    header = ["", *AGQA_COLUMNS.values()]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join([*lines, *(f"| {name} | {' | '.join(cells)} |" for name, cells in rows)])
+
+
+def _between(readme: str, begin: str, end: str, text: str) -> str:
+    if begin not in readme or end not in readme:
+        raise SystemExit(f"README.md lacks the markers {begin!r} and {end!r}")
+    head, rest = readme.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{begin}\n{text}\n{end}{tail}"
+
+
 def rewritten(readme: str, summary: dict, evaluation: dict) -> str:
-    """``readme`` with the text between its two markers replaced by the table of the headline."""
-    if BEGIN not in readme or END not in readme:
-        raise SystemExit(f"README.md lacks the markers {BEGIN!r} and {END!r}")
-    head, rest = readme.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    return f"{head}{BEGIN}\n{table(summary, evaluation)}\n{END}{tail}"
+    """``readme`` with the text between each pair of markers replaced by its table."""
+    readme = _between(readme, BEGIN, END, table(summary, evaluation))
+    return _between(readme, AGQA_BEGIN, AGQA_END, agqa_table(evaluation))
 
 
 def main() -> int:
@@ -67,7 +108,9 @@ def main() -> int:
     expected = rewritten(readme, summary, evaluation)
     if args.check:
         if expected != readme:
-            print(f"{args.readme}: the results table differs from {args.summary}; run {Path(__file__).name}")
+            print(
+                f"{args.readme}: a results table differs from {args.summary} or {args.eval}; run {Path(__file__).name}"
+            )
             return 1
         return 0
     args.readme.write_text(expected, encoding="utf-8")

@@ -96,6 +96,14 @@ GRIDS: dict[str, dict[str, dict]] = {
             "translation.actions": True,
         },
     },
+    # a question in words no training question has (test_novel_phrasing against the same questions in
+    # test_agqa): the question's embedding in the Q-Former's queries (and the frame offsets it weighs),
+    # and the LLM's own language kept by a lighter LoRA (the same scale alpha / r, a quarter of the rank)
+    "wording": {
+        "default": {},
+        "question-agnostic queries": {"model.qformer.question_aware": False, "model.qformer.frame_offsets": 0},
+        "lighter LoRA": {"model.lora.r": 2, "model.lora.alpha": 4},
+    },
 }
 NOVEL_SPLITS = ("test_novel_objects", "test_novel_verbs")
 
@@ -232,12 +240,26 @@ def open_vocabulary_table(rows: list[dict], title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def wording_table(rows: list[dict], title: str) -> str:
+    """Markdown table: the STAR-format test split, the AGQA-format one (all, binary, open), the same
+    AGQA questions in held-out wordings and what the new wording cost."""
+    header = ["Setup", "STAR test", "AGQA test", "binary", "open", "new wordings", "cost"]
+    lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        agqa, reworded = r.get("eval/test_agqa/accuracy"), r.get("eval/test_novel_phrasing/accuracy")
+        cells = [r["variant"], _fmt(r.get("eval/accuracy")), _fmt(agqa)]
+        cells += [_fmt(r.get(f"eval/test_agqa/accuracy_by_type_ans_type_{kind}")) for kind in ("binary", "open")]
+        cells += [_fmt(reworded), _fmt(None if agqa is None or reworded is None else agqa - reworded)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _fmt(value) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
 def write_table(name: str, base: Params, out: str | Path | None) -> str:
-    render = open_vocabulary_table if name == "open_vocabulary" else table
+    render = {"open_vocabulary": open_vocabulary_table, "wording": wording_table}.get(name, table)
     text = render(results(name, base), f"Grid {name} ({len(grid(name))} variants)")
     if out:
         from dygenc.io import atomic_file
