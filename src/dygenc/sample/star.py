@@ -470,7 +470,6 @@ def make_questions(scene: Scene, states: list[FrameState], rng: random.Random):
     return out
 
 
-
 def generate_split(
     n_questions: int,
     rng: random.Random,

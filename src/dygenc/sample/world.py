@@ -197,7 +197,6 @@ for _action in ACTIONS:
     OBJECT_VERBS[_action.obj].append(_action.verb)
 
 
-
 @dataclass
 class Scene:
     stations: list[list[str]]  # objects reachable from one spot
