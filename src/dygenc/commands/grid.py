@@ -14,7 +14,9 @@ OVERRIDES_PARAMS = False
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("action", choices=("run", "table"))
-    parser.add_argument("name", help="temporal | query_tokens | components | learning | profiles | open_vocabulary | wording")
+    parser.add_argument(
+        "name", help="temporal | query_tokens | components | learning | profiles | open_vocabulary | wording"
+    )
     parser.add_argument("--queue", action="store_true", help="queue the experiments (then: dvc exp run --run-all)")
     parser.add_argument("--dry-run", action="store_true", help="print the dvc commands only")
     parser.add_argument("--only", action="append", help="run only this variant (repeatable)")
