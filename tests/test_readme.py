@@ -101,7 +101,7 @@ def test_dvc_metrics_show_is_one_short_table(reproduced):
     lines = [line for line in shown.stdout.splitlines() if line.strip()]
     assert len(lines) == 2 and lines[1].startswith("metrics/summary.json"), shown.stdout
     header = lines[0].split()
-    assert {"accuracy", "shuffled", "Interaction", "Sequence", "compression", "train_s", "eval_s"} <= set(header)
+    assert {"accuracy", "shuffled", "novel_obj", "agqa", "agqa_bin", "reworded", "train_s", "eval_s"} <= set(header)
     assert max(map(len, lines)) <= 180, shown.stdout
     detailed = shell(".venv/bin/dvc metrics show metrics/eval.json --json", project)
     assert detailed.returncode == 0 and "multiple_choice_accuracy" in detailed.stdout, detailed.stderr

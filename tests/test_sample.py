@@ -149,11 +149,9 @@ def test_data_dvc_records_exactly_what_the_generator_writes(tmp_path):
     from dvc_data.hashfile.db import HashFileDB
     from dvc_objects.fs.local import LocalFileSystem
 
-    from dygenc.commands.sample import split_sizes
-    from dygenc.params import load_params
+    from dygenc.cli import main
 
-    cfg = load_params(ROOT / "params.yaml").sample
-    write_sample(tmp_path / "data", cfg.seed, split_sizes(cfg, "star"), cfg.questions_per_type)
+    assert main(["--params", str(ROOT / "params.yaml"), "sample", str(tmp_path / "data")]) == 0
     fs = LocalFileSystem()
     _, meta, obj = build(HashFileDB(fs, str(tmp_path / "odb")), str(tmp_path / "data"), fs, "md5", dry_run=True)
     (recorded,) = yaml.safe_load((ROOT / "data.dvc").read_text())["outs"]
