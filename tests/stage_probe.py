@@ -53,13 +53,19 @@ def recording_load(*args, **kwargs):
     return params
 
 
-params_module.load_params = recording_load
-code = main(sys.argv[2:])
-root = Path(params_module.__file__).resolve().parents[1]  # src/
-modules = sorted(
-    str(Path(m.__file__).resolve().relative_to(root.parent))
-    for name, m in list(sys.modules.items())
-    if name.startswith("dygenc") and name not in already and getattr(m, "__file__", None)
-)
-Path(sys.argv[1]).write_text(json.dumps({"code": code, "params": sorted(reads), "modules": modules}))
-sys.exit(code)
+def probe() -> int:
+    params_module.load_params = recording_load
+    code = main(sys.argv[2:])
+    root = Path(params_module.__file__).resolve().parents[1]  # src/
+    modules = sorted(
+        str(Path(m.__file__).resolve().relative_to(root.parent))
+        for name, m in list(sys.modules.items())
+        if name.startswith("dygenc") and name not in already and getattr(m, "__file__", None)
+    )
+    Path(sys.argv[1]).write_text(json.dumps({"code": code, "params": sorted(reads), "modules": modules}))
+    return code
+
+
+# a stage's worker processes (AGQA's reader spawns them) import this file again: only the parent probes
+if __name__ == "__main__":
+    sys.exit(probe())
