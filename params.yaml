@@ -16,7 +16,9 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
 
 prepare:
   dataset: star                 # star | agqa | episodes (the raw files' format)
-  splits:                       # output split: the raw split it is read from
+  # output split: the raw split it is read from (a comment here, not beside the key: `dvc exp run -S`
+  # rewrites an emptied map onto the key's line)
+  splits:
     train: train                # STAR: {train: train, val: train, test: val} (STAR's test answers are hidden)
     val: val                    # AGQA: {train: train, val: train, test: test} (AGQA has no val split)
     test: test
@@ -24,7 +26,8 @@ prepare:
     test_novel_verbs: test_novel_verbs
     val_novel_objects: val_novel_objects
     val_novel_verbs: val_novel_verbs
-  also:                         # further datasets in folders under --raw, prepared into the same splits
+  # further datasets in folders under --raw, prepared into the same splits
+  also:
     agqa:
       dataset: agqa
       splits: {train: train, val: train, test_agqa: test, test_novel_phrasing: novel_phrasing}
