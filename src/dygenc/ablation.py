@@ -209,53 +209,64 @@ def table(rows: list[dict], title: str) -> str:
     prefix = "eval/accuracy_by_type_"
     logged = sorted({k[len(prefix) :] for r in rows for k in r if k.startswith(prefix) and k != f"{prefix}Average"})
     types = list(STAR_TYPES) if not logged or set(logged) <= set(STAR_TYPES) else logged
-    header = ["Setup", *types, "Avg.", "Shuffled", "Compr.", "Train s"]
-    lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for r in rows:
-        cells = [r["variant"]]
-        cells += [_fmt(r.get(f"{prefix}{t}")) for t in types]
-        cells += [_fmt(r.get("eval/accuracy")), _fmt(r.get("eval/accuracy_shuffled_graphs"))]
-        compression = r.get("eval/compression")
-        cells.append(
-            f"{compression:.3f}x" if compression is not None else "-"
-        )  # three decimals: k = 1 compresses to ~0.003x
-        seconds = r.get("train/seconds")
-        cells.append(f"{seconds:.0f}" if seconds is not None else "-")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    body = [
+        [
+            r["variant"],
+            *(_fmt(r.get(f"{prefix}{t}")) for t in types),
+            _fmt(r.get("eval/accuracy")),
+            _fmt(r.get("eval/accuracy_shuffled_graphs")),
+            _fmt(r.get("eval/compression"), "{:.3f}x"),  # three decimals: k = 1 compresses to ~0.003x
+            _fmt(r.get("train/seconds"), "{:.0f}"),
+        ]
+        for r in rows
+    ]
+    return _markdown(title, ["Setup", *types, "Avg.", "Shuffled", "Compr.", "Train s"], body)
 
 
 def open_vocabulary_table(rows: list[dict], title: str) -> str:
     """Markdown table: accuracy on the in-vocabulary test split and on each open-vocabulary split
     (with the share of it grounding would reach), the LLM's graph tokens a question and compression."""
+    body = [
+        [
+            r["variant"],
+            _fmt(r.get("eval/accuracy")),
+            *(_fmt(r.get(f"eval/{split}/accuracy")) for split in NOVEL_SPLITS),
+            _fmt(r.get("eval/llm_input_tokens"), "{:.1f}"),
+            _fmt(r.get("eval/compression"), "{:.3f}x"),
+        ]
+        for r in rows
+    ]
     header = ["Setup", "In-vocab test", "Novel objects", "Novel verbs", "LLM tokens", "Compr."]
-    lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for r in rows:
-        cells = [r["variant"], _fmt(r.get("eval/accuracy"))]
-        cells += [_fmt(r.get(f"eval/{split}/accuracy")) for split in NOVEL_SPLITS]
-        tokens, compression = r.get("eval/llm_input_tokens"), r.get("eval/compression")
-        cells.append(f"{tokens:.1f}" if tokens is not None else "-")
-        cells.append(f"{compression:.3f}x" if compression is not None else "-")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    return _markdown(title, header, body)
 
 
 def wording_table(rows: list[dict], title: str) -> str:
     """Markdown table: the STAR-format test split, the AGQA-format one (all, binary, open), the same
     AGQA questions in held-out wordings and what the new wording cost."""
-    header = ["Setup", "STAR test", "AGQA test", "binary", "open", "new wordings", "cost"]
-    lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    body = []
     for r in rows:
         agqa, reworded = r.get("eval/test_agqa/accuracy"), r.get("eval/test_novel_phrasing/accuracy")
-        cells = [r["variant"], _fmt(r.get("eval/accuracy")), _fmt(agqa)]
-        cells += [_fmt(r.get(f"eval/test_agqa/accuracy_by_type_ans_type_{kind}")) for kind in ("binary", "open")]
-        cells += [_fmt(reworded), _fmt(None if agqa is None or reworded is None else agqa - reworded)]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+        body.append(
+            [
+                r["variant"],
+                _fmt(r.get("eval/accuracy")),
+                _fmt(agqa),
+                *(_fmt(r.get(f"eval/test_agqa/accuracy_by_type_ans_type_{kind}")) for kind in ("binary", "open")),
+                _fmt(reworded),
+                _fmt(None if agqa is None or reworded is None else agqa - reworded),
+            ]
+        )
+    header = ["Setup", "STAR test", "AGQA test", "binary", "open", "new wordings", "cost"]
+    return _markdown(title, header, body)
 
 
-def _fmt(value) -> str:
-    return "-" if value is None else f"{value:.2f}"
+def _markdown(title: str, header: list[str], body: list[list[str]]) -> str:
+    lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in body]) + "\n"
+
+
+def _fmt(value, pattern: str = "{:.2f}") -> str:
+    return "-" if value is None else pattern.format(value)
 
 
 def write_table(name: str, base: Params, out: str | Path | None) -> str:
