@@ -60,6 +60,7 @@ model:
     hidden_dim: 192
     dropout: 0.1
     pooling: question           # mean (the paper) | attention (a learned gate over a graph's nodes) | question (the gate reads the question too)
+    question_prize: true        # each node's text cosine to the question (G-Retriever's prize) steers question pooling and rides in the frame's token (false: the paper)
   qformer:
     layers: 2
     heads: 4
@@ -67,6 +68,7 @@ model:
     dropout: 0.1
     question_aware: true        # the question's embedding added to the queries (false: the paper)
     frame_offsets: 3            # W: later layers also attend up to W frames after / before what the layer before found (0: the paper)
+    null_key: true              # a learned key / value beside the frames: a query that finds nothing attends to it (false: the paper)
   lora:
     r: 8
     alpha: 16
@@ -84,6 +86,7 @@ align:                          # stage 1: the graph path alone, against the ans
   shuffle_buffer: 2000          # questions (whole episodes with episode_batches) shuffled at once
   episode_batches: true         # batches of whole episodes: each graph encoded once for all its questions (false: questions one by one)
   flip_pe_signs: true           # random Laplacian-PE signs per graph while training (false: the signs prepare stored)
+  closed_answers: 8             # the training split's N most frequent binary answers join every batch's candidates, so a yes / no or before / after question always meets its alternative (0: the batch's answers alone)
 
 train:                          # stage 2: the whole model
   epochs: 3                     # each limit_train_batches of the training split, validated after it

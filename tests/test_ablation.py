@@ -196,7 +196,10 @@ def test_grids_hold_the_papers_variants():
             "mlp projector",
             "question-agnostic queries",
             "no frame offsets",
+            "no null key",
+            "no question prize",
             "mean pooling",
+            "no closed answers",
             "questions one by one",
             "fixed PE signs",
             "no grounding",
@@ -351,6 +354,13 @@ def test_frame_offsets_without_question_aware_queries_or_a_second_layer_are_refu
     with pytest.raises(ParamsError, match="model.qformer.frame_offsets must be 0 or more, got -1"):
         variant_params(base, {"model.qformer.frame_offsets": -1})
     assert variant_params(base, {"model.qformer.question_aware": False, "model.qformer.frame_offsets": 0})
+
+
+def test_a_question_prize_without_question_pooling_is_refused():
+    base = load_params(PROJECT_PARAMS)
+    with pytest.raises(ParamsError, match="model.gnn.question_prize=true steers question pooling: .* got 'mean'"):
+        variant_params(base, {"model.gnn.pooling": "mean"})
+    assert variant_params(base, {"model.gnn.pooling": "mean", "model.gnn.question_prize": False})
 
 
 @pytest.fixture

@@ -101,6 +101,7 @@ PARAMS = project_params(
         "model.gnn.heads": 2,
         "model.gnn.hidden_dim": 32,
         "model.gnn.pooling": "attention",
+        "model.gnn.question_prize": False,
         "model.gnn.dropout": 0.1,
         "model.qformer.layers": 2,
         "model.qformer.heads": 2,

@@ -207,3 +207,34 @@ def test_the_same_settings_give_the_same_weights_and_metrics(params, prepared, t
     for weights in ("align/graph_path.safetensors", "model/weights.safetensors"):
         one, two = load_file(str(f1 / weights)), load_file(str(f2 / weights))
         assert one.keys() == two.keys() and all(bool((one[k] == two[k]).all()) for k in one), weights
+
+
+def test_no_test_string_reaches_the_trained_weights(params, prepared, tmp_path):
+    """A copy of the sample whose test split is another split (other questions about objects no
+    training episode has) trains to the same weights: stage 1 and stage 2 fit, start and pick
+    nothing from a split but train and val."""
+    import dataclasses
+    import shutil
+
+    from safetensors.torch import load_file
+
+    from dygenc.stages import embed as embed_stage
+
+    poisoned = {"shards": tmp_path / "poisoned" / "shards", "embeddings": tmp_path / "poisoned" / "embeddings"}
+    shutil.copytree(prepared["shards"], poisoned["shards"])
+    shutil.rmtree(poisoned["shards"] / "test")
+    shutil.copytree(prepared["shards"] / "test_novel_objects", poisoned["shards"] / "test")
+    embed_stage.run(poisoned["shards"], poisoned["embeddings"], params.embed, log=lambda _: None)
+    # bit-for-bit reruns need attention pooling (see the test above)
+    gnn = dataclasses.replace(params.model.gnn, pooling="attention")
+    params = dataclasses.replace(params, model=dataclasses.replace(params.model, gnn=gnn))
+    folders = []
+    for name, data in (("clean", prepared), ("poisoned", poisoned)):
+        folder = tmp_path / name
+        align_stage.run(params, str(data["shards"]), str(data["embeddings"]), folder / "align")
+        run_train(params, data, folder)
+        folders.append(folder)
+    clean, dirty = folders
+    for weights in ("align/graph_path.safetensors", "model/weights.safetensors"):
+        one, two = load_file(str(clean / weights)), load_file(str(dirty / weights))
+        assert one.keys() == two.keys() and all(bool((one[k] == two[k]).all()) for k in one), weights

@@ -11,7 +11,7 @@ from dygenc.data.prompts import AnswerDrafts, PromptBuilder
 from dygenc.errors import DataError, ParamsError
 from dygenc.grounding import attention_shares
 from dygenc.model.checkpoint import assert_same_architecture, build_model, load_model, save_model
-from dygenc.model.graph_encoder import GraphTransformer
+from dygenc.model.graph_encoder import PRIZE_GAIN, GraphTransformer, QuestionPooling
 from dygenc.model.projector import Projector
 from dygenc.model.qformer import OFFSET_GAIN, QFormer
 from dygenc.model.temporal import RotaryTimeEncoding, build_temporal_encoding
@@ -92,6 +92,51 @@ def test_padding_frames_change_nothing():
     mask = torch.tensor([[False] * 3 + [True] * 4])
     alone = qformer(tokens, torch.zeros(1, 3, dtype=torch.bool)).queries
     assert torch.allclose(alone, qformer(padded, mask).queries, atol=1e-5)
+
+
+def test_the_question_prize_steers_pooling_and_rides_in_the_token():
+    torch.manual_seed(0)
+    h, question = torch.randn(5, 8), torch.randn(5, 6)
+    index = torch.tensor([0, 0, 0, 1, 1])  # two frames: three nodes, then two
+    prize = torch.tensor([0.1, 0.6, 0.2, 0.3, 0.3])
+    plain, prized = QuestionPooling(8, 6), QuestionPooling(8, 6, prize=True)
+    prized.load_state_dict(plain.state_dict(), strict=False)
+    assert not any("prize" in name for name in plain.state_dict())
+    # the gain starts at zero: the gate's weights are the plain pooling's
+    assert torch.allclose(prized.weights(h, question, index, 2, prize), plain.weights(h, question, index, 2))
+    with torch.no_grad():
+        prized.prize_gate.fill_(1.0)
+    weights = prized.weights(h, question, index, 2, prize).squeeze(-1)
+    expected = plain.weights(h, question, index, 2).squeeze(-1) * torch.exp(PRIZE_GAIN * prize)
+    expected = expected / torch.zeros(2).index_add(0, index, expected)[index]
+    assert torch.allclose(weights, expected, atol=1e-5) and weights[1] > 0.99  # the named node's frame share
+    # the token is the plain pooled state plus the pooled prize along the learned direction
+    tokens = prized(h, question, index, 2, prize)
+    pooled_prize = torch.zeros(2).index_add(0, index, weights * prize)
+    states = torch.zeros(2, 8).index_add(0, index, weights[:, None] * h)
+    assert torch.allclose(tokens, states + pooled_prize[:, None] * prized.prize_token, atol=1e-5)
+
+
+def test_a_null_key_lets_a_query_attend_to_no_frame():
+    torch.manual_seed(0)
+    kwargs = dict(dim=8, num_queries=1, layers=1, heads=2, ffn_mult=4, dropout=0.0)
+    padding = torch.zeros(1, 4, dtype=torch.bool)
+    plain, null = QFormer(**kwargs).eval(), QFormer(**kwargs, null_key=True).eval()
+    tokens = torch.randn(1, 4, 8)
+    assert torch.allclose(plain(tokens, padding, return_attention=True).attention[0].sum(-1), torch.ones(1, 2, 1))
+    weights = null(tokens, padding, return_attention=True).attention[0]
+    assert weights.shape == (1, 2, 1, 4) and (weights.sum(-1) < 1).all()  # the null key holds the rest
+
+    # a null key in the query's own direction takes all the attention: the output reads no frame
+    attention, seen = null.layers[0].cross_attn, []
+    hook = attention.register_forward_pre_hook(lambda module, args: seen.append(args[0][0, 0]))
+    null(tokens, padding)
+    hook.remove()
+    with torch.no_grad():
+        projected = torch.nn.functional.linear(seen[0], attention.in_proj_weight[:8], attention.in_proj_bias[:8])
+        attention.bias_k.copy_(100.0 * projected)
+    assert null(tokens, padding, return_attention=True).attention[0].sum() < 1e-3
+    assert torch.allclose(null(tokens, padding).queries, null(torch.randn(1, 4, 8), padding).queries, atol=1e-4)
 
 
 def test_frame_offsets_attend_relative_to_what_the_layer_before_found():

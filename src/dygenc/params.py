@@ -85,6 +85,7 @@ class AlignParams:
     shuffle_buffer: int
     episode_batches: bool
     flip_pe_signs: bool
+    closed_answers: int
 
 
 @dataclass
@@ -263,6 +264,11 @@ class Params:
                 )
         if m.num_query_tokens < 1:
             raise ParamsError(f"model.num_query_tokens must be at least 1, got {m.num_query_tokens}")
+        if m.gnn.question_prize and m.gnn.pooling != "question":
+            raise ParamsError(
+                f"model.gnn.question_prize=true steers question pooling: it needs model.gnn.pooling='question', "
+                f"got {m.gnn.pooling!r}"
+            )
         if m.qformer.question_aware and not m.sequence_encoder:
             raise ParamsError("model.qformer.question_aware=true needs model.sequence_encoder=true")
         if m.qformer.frame_offsets < 0:

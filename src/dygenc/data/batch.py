@@ -184,12 +184,14 @@ class Collator:
         max_graphs: int,
         layouts: PromptLayouts | None = None,
         flip_pe_signs: bool = False,
+        closed_answers: Sequence[str] = (),
     ) -> None:
         self.table = table
         self.model = model
         self.max_graphs = max_graphs
         self.layouts = layouts
         self.flip_pe_signs = flip_pe_signs
+        self.closed_answers = list(closed_answers)
 
     def __call__(self, samples: list[QuestionSample]) -> Batch:
         for sample in samples:
@@ -201,7 +203,8 @@ class Collator:
         if self.flip_pe_signs:
             samples = flip_pe_signs(samples)
         questions = [s.question for s in samples]
-        candidates = list(dict.fromkeys(text for q in questions for text in [q.answer, *q.choices] if text))
+        asked = [text for q in questions for text in [q.answer, *q.choices] if text]
+        candidates = list(dict.fromkeys(asked + self.closed_answers))
         position = {text: i for i, text in enumerate(candidates)}
         rows = [[position[c] for c in q.choices] or list(range(len(candidates))) for q in questions]
         choice_index = torch.full((len(samples), max(1, max(len(r) for r in rows))), -1, dtype=torch.long)

@@ -17,6 +17,7 @@ import importlib
 import io
 import json
 import math
+from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -210,6 +211,28 @@ def iter_episodes(split_dir: str | Path) -> Iterator[tuple[Episode, np.ndarray]]
     yield from _pipeline(str(split_dir), shuffle=0, seed=0)
 
 
+def episode_texts(episode: Episode) -> tuple[list[str], list[str]]:
+    """(label occurrences, question-side strings) of an episode: node and edge labels, and the
+    questions, answers and choices."""
+    labels = [label for f in episode.frames for label in f.graph.nodes]
+    labels += [label for f in episode.frames for _, _, label in f.graph.edges]
+    questions = []
+    for q in episode.questions:
+        questions.append(q.question)
+        questions += [q.answer] if q.answer else []
+        questions += q.choices
+    return labels, questions
+
+
+def split_texts(split_dir: str | Path) -> list[str]:
+    """Every distinct label, question, answer and choice of one split, sorted."""
+    texts: set[str] = set()
+    for episode, _ in iter_episodes(split_dir):
+        labels, questions = episode_texts(episode)
+        texts.update(labels, questions)
+    return sorted(texts)
+
+
 @dataclass
 class QuestionSample:
     """One question with the graphs it reads: what the DataModule batches.
@@ -316,6 +339,15 @@ class QuestionStream(torch.utils.data.IterableDataset):
 def _expand_all(source: Iterable[tuple[Episode, np.ndarray]]) -> Iterator[QuestionSample]:
     for episode, pe in source:
         yield from expand_questions(episode, pe)
+
+
+def closed_answers(split_dir: str | Path, n: int) -> list[str]:
+    """The ``n`` most frequent answers of a split's binary questions (*yes*, *no*, *before*,
+    *after*), most frequent first: none where it has no binary question."""
+    counts = Counter(
+        s.question.answer for s in QuestionStream(split_dir) if s.question.type == "binary" and s.question.answer
+    )
+    return [answer for answer, _ in counts.most_common(n)] if n > 0 else []
 
 
 def training_vocabulary(shards: str | Path) -> dict:

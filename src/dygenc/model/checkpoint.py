@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections.abc import Iterable
 from pathlib import Path
 
 from safetensors.torch import load_file, save_file
@@ -130,11 +131,11 @@ def save_alignment(out: str | os.PathLike, info: dict, weights: dict[str, Tensor
 
 
 def start_from_alignment(
-    model: DyGEnc, align_dir: str | os.PathLike, table: LabelTable, prompts: PromptBuilder
+    model: DyGEnc, align_dir: str | os.PathLike, table: LabelTable, prompts: PromptBuilder, texts: Iterable[str]
 ) -> dict:
     """Hands stage 1 over to stage 2 (:meth:`DyGEnc.init_from_alignment`, the aligned projector's
-    map fitted on the table's short strings: labels and answers, what soft tokens stand for);
-    returns stage 1's record. Weights trained for another graph path or text encoder are refused,
+    map fitted on the short strings of ``texts``, the training split's: labels and answers, what soft
+    tokens stand for; no other split's string shapes a weight); returns stage 1's record. Weights trained for another graph path or text encoder are refused,
     naming both sides."""
     align_dir = Path(align_dir)
     info = load_json(align_dir / ALIGN_INFO)
@@ -145,7 +146,7 @@ def start_from_alignment(
         raise DataError(
             f"stage 1 in {align_dir} used text encoder {info['text_encoder']!r}, the embeddings {table.encoder!r}"
         )
-    short = [t for t in table.texts if len(t.split()) <= 4]
+    short = sorted({t for t in texts if len(t.split()) <= 4})
     model.init_from_alignment(
         load_file(str(align_dir / ALIGN_WEIGHTS)), table.vectors[table.rows(short)], [prompts.plain(t) for t in short]
     )

@@ -26,6 +26,7 @@ class GraphEncoderConfig:
     hidden_dim: int
     dropout: float
     pooling: str
+    question_prize: bool
 
     CHOICES: ClassVar[dict[str, str]] = {"pooling": "dygenc.model.graph_encoder:POOLINGS"}
 
@@ -38,6 +39,7 @@ class QFormerConfig:
     dropout: float
     question_aware: bool
     frame_offsets: int
+    null_key: bool
 
 
 @dataclass

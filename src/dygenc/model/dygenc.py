@@ -54,6 +54,7 @@ class GraphPath(nn.Module):
             dropout=g.dropout,
             pooling=g.pooling,
             question_dim=question_dim,
+            question_prize=g.question_prize,
         )
         self.temporal = build_temporal_encoding(config.temporal_encoding, config.graph_dim, config.time_scale)
         self.sequence_encoder = (
@@ -66,6 +67,7 @@ class GraphPath(nn.Module):
                 dropout=q.dropout,
                 question_dim=question_dim if q.question_aware else None,
                 frame_offsets=q.frame_offsets,
+                null_key=q.null_key,
             )
             if config.sequence_encoder
             else None
@@ -81,14 +83,24 @@ class GraphPath(nn.Module):
         padding = graphs.sequence < 0
         if self.encoder.pools_per_question:  # every question pools its own frames' nodes
             b, m = graphs.sequence.shape
-            h = self.encoder.node_states(graphs.x, graphs.edge_index, graphs.edge_attr)  # [N, d]
-            question = question_emb[graphs.slot_index // m]  # [R, q] the question of each (node, slot) row
-            tokens = self.encoder.pool(h[graphs.slot_nodes], question, graphs.slot_index, b * m).view(b, m, -1)
+            h, question, index, prize = self._pooling_rows(graphs, question_emb)
+            tokens = self.encoder.pool(h, question, index, b * m, prize).view(b, m, -1)
         else:  # each distinct graph pooled once; each question gathers its own sequence
             h = self.encoder(graphs.x, graphs.edge_index, graphs.edge_attr, graphs.node_graph, graphs.num_graphs)
             tokens = h[graphs.sequence.clamp(min=0)]  # [B, m, d]
         tokens = self.temporal(tokens, graphs.t_norm).masked_fill(padding.unsqueeze(-1), 0.0)
         return tokens, padding
+
+    def _pooling_rows(self, graphs: GraphBatch, question_emb: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """What question pooling reads per (node, question-frame) row: the node's state [R, d], the
+        question's embedding [R, q], the row's slot [R] and the node label's cosine to the question [R]
+        (the node features start with the label's embedding, in the question's space)."""
+        m = graphs.sequence.shape[1]
+        h = self.encoder.node_states(graphs.x, graphs.edge_index, graphs.edge_attr)  # [N, d]
+        question = question_emb[graphs.slot_index // m]
+        labels = graphs.x[graphs.slot_nodes, : question.shape[-1]]
+        prize = nn.functional.cosine_similarity(labels.float(), question.float(), dim=-1)
+        return h[graphs.slot_nodes], question, graphs.slot_index, prize
 
     @property
     def points_at_nodes(self) -> bool:
@@ -100,13 +112,13 @@ class GraphPath(nn.Module):
         """[R] how much of each question's attention each of its frames' nodes takes (the rows of
         ``graphs.slot_nodes``): the last Q-Former layer's cross-attention on the node's frame (mean
         over heads and queries) x the node's question-pooling weight in that frame. Per question the
-        rows sum to 1; a pointer over the episode's nodes that reads no label's meaning."""
+        rows sum to 1 (less the Q-Former's null key's share); a pointer over the episode's nodes that
+        reads no label's meaning."""
         if not self.points_at_nodes:
             raise ValueError("node attention needs model.gnn.pooling=question and the Q-Former")
         b, m = graphs.sequence.shape
-        h = self.encoder.node_states(graphs.x, graphs.edge_index, graphs.edge_attr)  # [N, d]
-        question = question_emb[graphs.slot_index // m]
-        pooled = self.encoder.pool.weights(h[graphs.slot_nodes], question, graphs.slot_index, b * m).squeeze(-1)
+        h, question, index, prize = self._pooling_rows(graphs, question_emb)
+        pooled = self.encoder.pool.weights(h, question, index, b * m, prize).squeeze(-1)
         frames = self(graphs, question_emb, return_attention=True).attention[-1].float().mean(dim=(1, 2))  # [B, m]
         return pooled.float() * frames.flatten()[graphs.slot_index]
 

@@ -3,11 +3,16 @@
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 from torch_geometric.nn import AttentionalAggregation, TransformerConv, global_mean_pool
 from torch_geometric.utils import scatter, softmax
 
 from dygenc.errors import ParamsError
+
+# The prize is a cosine, its useful spread a few tenths: the gain lets Adam's small steps make it
+# outweigh the gate's own logits within one stage-1 run (as the Q-Former's offset gain)
+PRIZE_GAIN = 30.0
 
 POOLINGS = {
     "mean": "the mean of the node states (the paper)",
@@ -21,25 +26,42 @@ class QuestionPooling(nn.Module):
     nodes differ from one question to the next, so a question about what the person could sit on
     keeps the sofa that another question's pooling would average away.
 
-    ``forward(h [R, d], question [R, q], index [R], size) -> [size, d]``: R (node, question-frame)
-    rows, ``index`` the question-frame each row pools into."""
+    With ``prize``, each row also has a prize, its label's text cosine to the question (G-Retriever's
+    node prize): a learned multiple of it joins the gate's logit, and the pooled prize rides in the
+    token along a learned direction, so the frames hold how well they match what the question names
+    (*Did they hold a book?*: a frame with a book, or none).
 
-    def __init__(self, dim: int, question_dim: int) -> None:
+    ``forward(h [R, d], question [R, q], index [R], size, prize [R]) -> [size, d]``: R (node,
+    question-frame) rows, ``index`` the question-frame each row pools into."""
+
+    def __init__(self, dim: int, question_dim: int, prize: bool = False) -> None:
         super().__init__()
         self.question = nn.Linear(question_dim, dim)
         self.gate = nn.Sequential(nn.Linear(dim, dim // 2), nn.GELU(), nn.Linear(dim // 2, 1))
+        self.prize_gate = nn.Parameter(torch.empty(1)) if prize else None
+        self.prize_token = nn.Parameter(torch.empty(dim)) if prize else None
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
         for linear in (self.question, self.gate[0], self.gate[2]):
             linear.reset_parameters()
+        if self.prize_gate is not None:
+            nn.init.zeros_(self.prize_gate)
+            nn.init.normal_(self.prize_token)
 
-    def weights(self, h: Tensor, question: Tensor, index: Tensor, size: int) -> Tensor:
+    def weights(self, h: Tensor, question: Tensor, index: Tensor, size: int, prize: Tensor | None = None) -> Tensor:
         """[R, 1] each row's share of its question-frame (they sum to 1 per frame)."""
-        return softmax(self.gate(h + self.question(question)), index, num_nodes=size)
+        logits = self.gate(h + self.question(question))
+        if self.prize_gate is not None:
+            logits = logits + PRIZE_GAIN * self.prize_gate * prize.unsqueeze(-1)
+        return softmax(logits, index, num_nodes=size)
 
-    def forward(self, h: Tensor, question: Tensor, index: Tensor, size: int) -> Tensor:
-        return scatter(self.weights(h, question, index, size) * h, index, dim=0, dim_size=size, reduce="sum")
+    def forward(self, h: Tensor, question: Tensor, index: Tensor, size: int, prize: Tensor | None = None) -> Tensor:
+        weights = self.weights(h, question, index, size, prize)
+        pooled = scatter(weights * h, index, dim=0, dim_size=size, reduce="sum")
+        if self.prize_token is not None:
+            pooled = pooled + scatter(weights * prize.unsqueeze(-1), index, dim=0, dim_size=size) * self.prize_token
+        return pooled
 
 
 class GraphTransformer(nn.Module):
@@ -64,6 +86,7 @@ class GraphTransformer(nn.Module):
         dropout: float,
         pooling: str,
         question_dim: int | None = None,
+        question_prize: bool = False,
     ) -> None:
         super().__init__()
         if pooling not in POOLINGS:
@@ -82,7 +105,7 @@ class GraphTransformer(nn.Module):
         elif pooling == "question":
             if question_dim is None:
                 raise ValueError("question pooling needs the question embedding's width")
-            self.pool = QuestionPooling(out_dim, question_dim)
+            self.pool = QuestionPooling(out_dim, question_dim, prize=question_prize)
         else:
             self.pool = None
         self.reset_parameters()

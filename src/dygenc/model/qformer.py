@@ -21,13 +21,13 @@ class QFormerOutput:
 class QFormerLayer(nn.Module):
     """Pre-norm block: self-attention over the queries, cross-attention to the graph tokens, FFN."""
 
-    def __init__(self, *, dim: int, heads: int, ffn_mult: int, dropout: float) -> None:
+    def __init__(self, *, dim: int, heads: int, ffn_mult: int, dropout: float, null_key: bool = False) -> None:
         super().__init__()
         self.norm_self = nn.LayerNorm(dim)
         self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
         self.norm_query = nn.LayerNorm(dim)
         self.norm_memory = nn.LayerNorm(dim)
-        self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True, add_bias_kv=null_key)
         self.norm_ffn = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(
             nn.Linear(dim, ffn_mult * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(ffn_mult * dim, dim)
@@ -53,7 +53,7 @@ class QFormerLayer(nn.Module):
     ):
         """queries: [B, k, d], memory: [B, m, d], padding_mask: [B, m] (True = padding), bias: [B, heads,
         k, m] added to the cross-attention logits -> ([B, k, d], cross-attention weights [B, heads, k, m]
-        or None)."""
+        or None). With a null key the weights on the m frames sum to 1 minus the null key's share."""
         q = self.norm_self(queries)
         queries = queries + self.dropout(self.self_attn(q, q, q, need_weights=False)[0])
         mask = None
@@ -68,6 +68,8 @@ class QFormerLayer(nn.Module):
             need_weights=need_weights,
             average_attn_weights=False,
         )
+        if weights is not None:
+            weights = weights[..., : memory.shape[1]]  # the null key (add_bias_kv) is appended last
         queries = queries + self.dropout(attended)
         queries = queries + self.dropout(self.ffn(self.norm_ffn(queries)))
         return queries, weights
@@ -85,6 +87,11 @@ class QFormer(nn.Module):
     read off the question. "What happened after X?" then takes two lookups in two layers: find X,
     then the frame after it, which a query that only compares contents with times cannot express.
     The weights start at zero (the paper's Q-Former).
+
+    With ``null_key``, every cross-attention also has a learned key and value that belong to no frame
+    (``add_bias_kv``). Softmax weights over the frames alone sum to 1 whatever they hold, so a query
+    cannot say that no frame has what the question asks (*Did they hold a book?*); attending to the
+    null key can.
     """
 
     def __init__(
@@ -98,6 +105,7 @@ class QFormer(nn.Module):
         dropout: float,
         question_dim: int | None = None,
         frame_offsets: int = 0,
+        null_key: bool = False,
     ) -> None:
         super().__init__()
         if frame_offsets and not question_dim:
@@ -111,7 +119,8 @@ class QFormer(nn.Module):
             nn.Linear(question_dim, (layers - 1) * heads * (2 * frame_offsets + 1)) if frame_offsets else None
         )
         self.layers = nn.ModuleList(
-            QFormerLayer(dim=dim, heads=heads, ffn_mult=ffn_mult, dropout=dropout) for _ in range(layers)
+            QFormerLayer(dim=dim, heads=heads, ffn_mult=ffn_mult, dropout=dropout, null_key=null_key)
+            for _ in range(layers)
         )
         self.norm = nn.LayerNorm(dim)
         self.reset_parameters()

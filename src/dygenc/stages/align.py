@@ -12,7 +12,7 @@ import lightning as L
 from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import LabelTable
-from dygenc.data.shards import shard_info
+from dygenc.data.shards import closed_answers, shard_info
 from dygenc.fitting import fit_alignment
 from dygenc.io import write_json
 from dygenc.model.checkpoint import save_alignment
@@ -54,11 +54,12 @@ def run(
         L.seed_everything(cfg.seed, workers=True)
         table, data = LabelTable.load(embeddings), shard_info(shards)
         feature_dim = table.dim + data["lap_pe_k"]
+        closed = closed_answers(f"{str(shards).rstrip('/')}/train", cfg.closed_answers)
         dm = DyGEncDataModule(
             shards,
             batch_size=cfg.batch_size,
-            train_collate=Collator(table, model, max_graphs, flip_pe_signs=cfg.flip_pe_signs),
-            val_collate=Collator(table, model, max_graphs),
+            train_collate=Collator(table, model, max_graphs, flip_pe_signs=cfg.flip_pe_signs, closed_answers=closed),
+            val_collate=Collator(table, model, max_graphs, closed_answers=closed),
             shuffle_buffer=cfg.shuffle_buffer,
             episode_batches=cfg.episode_batches,
             seed=cfg.seed,

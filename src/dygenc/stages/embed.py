@@ -8,8 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from dygenc.data.embeddings import Embedder, LabelTable
-from dygenc.data.graphs import Episode
-from dygenc.data.shards import iter_episodes, split_dirs
+from dygenc.data.shards import episode_texts, iter_episodes, split_dirs
 from dygenc.io import write_json
 from dygenc.params import EmbedParams, Params
 
@@ -24,19 +23,6 @@ def main(args: argparse.Namespace, params: Params) -> None:
     stats = run(args.shards, args.out, params.embed)
     if args.metrics:
         write_json(args.metrics, stats)
-
-
-def episode_texts(episode: Episode) -> tuple[list[str], list[str]]:
-    """(label occurrences, question-side strings) of an episode: node and edge labels, and the
-    questions, answers and choices."""
-    labels = [label for f in episode.frames for label in f.graph.nodes]
-    labels += [label for f in episode.frames for _, _, label in f.graph.edges]
-    questions = []
-    for q in episode.questions:
-        questions.append(q.question)
-        questions += [q.answer] if q.answer else []
-        questions += q.choices
-    return labels, questions
 
 
 def run(shards: str | Path, out: str | Path, params: EmbedParams, log: Callable[[str], None] = print) -> dict:
