@@ -186,7 +186,8 @@ def test_graph_path_output_of_a_question_does_not_depend_on_its_batch(tiny_param
 
 def test_node_attention_shares_each_questions_attention_among_its_nodes_in_slot_order(tiny_params, data):
     """The pointer grounding reads: one weight per (question, frame, node) row of the collated batch,
-    summing to 1 per question, and the rows are the labels :func:`slot_labels` names."""
+    summing per question to the share of the last Q-Former layer's attention on frames (1 less the
+    null key's), and the rows are the labels :func:`slot_labels` names."""
     model, _ = model_for(tiny_params, data)
     model.eval()
     samples = data.questions("train", 6)
@@ -195,7 +196,10 @@ def test_node_attention_shares_each_questions_attention_among_its_nodes_in_slot_
     rows = slot_labels(samples)
     assert weights.shape == batch.graphs.slot_nodes.shape == (len(rows),)
     question = torch.tensor([q for q, _ in rows])
-    assert torch.allclose(torch.zeros(6).index_add_(0, question, weights), torch.ones(6), atol=1e-5)
+    on_frames = model.graph_path(batch.graphs, batch.question_emb, return_attention=True).attention[-1]
+    on_frames = on_frames.float().mean(dim=(1, 2)).sum(-1)  # [B]
+    assert model.config.qformer.null_key and (on_frames < 1).all()
+    assert torch.allclose(torch.zeros(6).index_add_(0, question, weights), on_frames, atol=1e-5)
     features = batch.graphs.x[batch.graphs.slot_nodes, : data.table.dim]
     assert torch.equal(features, data.table.vectors[data.table.rows([label for _, label in rows])].float())
     shares = attention_shares(weights.numpy(), samples)

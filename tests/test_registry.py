@@ -244,10 +244,10 @@ def test_explain_names_the_node_and_the_attended_frames(saved_model):
     assert out["explanation"]["action"] == {"label": "fetch", "frame_id": node["frames"][-1]}
     assert len(node["frames"]) == 2 and list(node["node_ids"]) == node["frames"]  # the frames holding a kettle
     assert all(isinstance(i, int) and 0 <= i < 3 for i in node["node_ids"].values())
-    # three frames, the whole episode, each once: the attention over them sums to one
+    # three frames, the whole episode, each once: the attention over them is what the null key left
     assert len({a["frame_id"] for a in attended}) == 3 and set(node["frames"]) <= {a["frame_id"] for a in attended}
     weights = [a["weight"] for a in attended]
-    assert weights == sorted(weights, reverse=True) and sum(weights) == pytest.approx(1.0, abs=1e-3)
+    assert weights == sorted(weights, reverse=True) and 0 < sum(weights) <= 1 + 1e-3
 
 
 def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
