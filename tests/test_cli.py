@@ -199,8 +199,12 @@ def test_bad_params_are_refused_with_the_valid_choices(tmp_path, capsys):
     assert "model.variant='fancy' is not valid; choose one of: dygenc, full_text, zero_shot, question_only" in (
         capsys.readouterr().err
     )
-    assert main(["--params", str(PROJECT_PARAMS), "train", "-S", "model.gnn.pooling=max", *argv[3:]]) == 2
+    pooling = ["-S", "model.gnn.pooling=max", "-S", "model.gnn.question_prize=false"]
+    assert main(["--params", str(PROJECT_PARAMS), "train", *pooling, *argv[3:]]) == 2
     assert "model.gnn.pooling='max' is not valid; choose one of: mean, attention" in capsys.readouterr().err
+    # with the prize on, what it needs is said first
+    assert main(["--params", str(PROJECT_PARAMS), "train", "-S", "model.gnn.pooling=max", *argv[3:]]) == 2
+    assert "it needs model.gnn.pooling='question', got 'max'" in capsys.readouterr().err
 
 
 def test_params_yaml_is_the_one_source_of_defaults(tmp_path, capsys):

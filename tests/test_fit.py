@@ -167,6 +167,9 @@ def test_early_stopping_fires_and_the_export_is_the_best_checkpoint(params, prep
             question.answer = "person"  # an answer the training never asks for
     write_split(episodes, shards / "val", "val", lap_pe_k=4, max_episodes_per_shard=1000, dataset="star")
     params.align.enabled, params.model.projector = False, "mlp"
+    # the question prize hands the soft tokens the person node, which the questions name: the untaught
+    # answer's loss then keeps creeping down instead of rising
+    params.model.gnn.question_prize = False
     t = params.train
     t.epochs, t.patience, t.lr, t.graph_lr, t.grad_clip, t.warmup_epochs = 20, 2, 5e-2, 1e-2, 1.0, 0.0
     params.model.llm = str(save_tiny_llm(tmp_path / "llm", initializer_range=0.5))
