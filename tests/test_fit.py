@@ -189,15 +189,26 @@ def test_early_stopping_fires_and_the_export_is_the_best_checkpoint(params, prep
     assert all(torch.equal(exported[k], best["state_dict"][k]) for k in exported)
 
 
-def test_the_same_settings_give_the_same_weights_and_metrics(params, prepared, tmp_path):
+def bit_for_bit(params):
+    """``params`` with attention pooling: reruns with question pooling (the default) agree to ~1e-5 on
+    the CPU, not bit for bit (its cause not yet found)."""
     import dataclasses
 
+    gnn = dataclasses.replace(params.model.gnn, pooling="attention", question_prize=False)
+    return dataclasses.replace(params, model=dataclasses.replace(params.model, gnn=gnn))
+
+
+def assert_same_weights(first, second):
+    """Stage 1's and stage 2's weights in two run folders are equal bit for bit."""
     from safetensors.torch import load_file
 
-    # attention pooling: reruns with question pooling (the default) agree to ~1e-5 on the CPU, not bit
-    # for bit (its cause not yet found)
-    gnn = dataclasses.replace(params.model.gnn, pooling="attention")
-    params = dataclasses.replace(params, model=dataclasses.replace(params.model, gnn=gnn))
+    for weights in ("align/graph_path.safetensors", "model/weights.safetensors"):
+        one, two = load_file(str(first / weights)), load_file(str(second / weights))
+        assert one.keys() == two.keys() and all(bool((one[k] == two[k]).all()) for k in one), weights
+
+
+def test_the_same_settings_give_the_same_weights_and_metrics(params, prepared, tmp_path):
+    params = bit_for_bit(params)
     runs = []
     for name in ("first", "second"):
         folder = tmp_path / name
@@ -207,19 +218,14 @@ def test_the_same_settings_give_the_same_weights_and_metrics(params, prepared, t
     (a1, t1, f1), (a2, t2, f2) = runs
     assert (a1["val_accuracy"], a1["val_loss"]) == (a2["val_accuracy"], a2["val_loss"])
     assert t1["best_val_loss"] == t2["best_val_loss"]
-    for weights in ("align/graph_path.safetensors", "model/weights.safetensors"):
-        one, two = load_file(str(f1 / weights)), load_file(str(f2 / weights))
-        assert one.keys() == two.keys() and all(bool((one[k] == two[k]).all()) for k in one), weights
+    assert_same_weights(f1, f2)
 
 
 def test_no_test_string_reaches_the_trained_weights(params, prepared, tmp_path):
     """A copy of the sample whose test split is another split (other questions about objects no
     training episode has) trains to the same weights: stage 1 and stage 2 fit, start and pick
     nothing from a split but train and val."""
-    import dataclasses
     import shutil
-
-    from safetensors.torch import load_file
 
     from dygenc.stages import embed as embed_stage
 
@@ -228,16 +234,11 @@ def test_no_test_string_reaches_the_trained_weights(params, prepared, tmp_path):
     shutil.rmtree(poisoned["shards"] / "test")
     shutil.copytree(prepared["shards"] / "test_novel_objects", poisoned["shards"] / "test")
     embed_stage.run(poisoned["shards"], poisoned["embeddings"], params.embed, log=lambda _: None)
-    # bit-for-bit reruns need attention pooling (see the test above)
-    gnn = dataclasses.replace(params.model.gnn, pooling="attention")
-    params = dataclasses.replace(params, model=dataclasses.replace(params.model, gnn=gnn))
+    params = bit_for_bit(params)
     folders = []
     for name, data in (("clean", prepared), ("poisoned", poisoned)):
         folder = tmp_path / name
         align_stage.run(params, str(data["shards"]), str(data["embeddings"]), folder / "align")
         run_train(params, data, folder)
         folders.append(folder)
-    clean, dirty = folders
-    for weights in ("align/graph_path.safetensors", "model/weights.safetensors"):
-        one, two = load_file(str(clean / weights)), load_file(str(dirty / weights))
-        assert one.keys() == two.keys() and all(bool((one[k] == two[k]).all()) for k in one), weights
+    assert_same_weights(*folders)

@@ -211,6 +211,11 @@ def iter_episodes(split_dir: str | Path) -> Iterator[tuple[Episode, np.ndarray]]
     yield from _pipeline(str(split_dir), shuffle=0, seed=0)
 
 
+def train_split(shards: str | Path) -> str:
+    """The training split's folder (or URL) in a shard folder: what everything fitted reads."""
+    return f"{str(shards).rstrip('/')}/train"
+
+
 def episode_texts(episode: Episode) -> tuple[list[str], list[str]]:
     """(label occurrences, question-side strings) of an episode: node and edge labels, and the
     questions, answers and choices."""
@@ -344,10 +349,12 @@ def _expand_all(source: Iterable[tuple[Episode, np.ndarray]]) -> Iterator[Questi
 def closed_answers(split_dir: str | Path, n: int) -> list[str]:
     """The ``n`` most frequent answers of a split's binary questions (*yes*, *no*, *before*,
     *after*), most frequent first: none where it has no binary question."""
+    if n <= 0:
+        return []
     counts = Counter(
         s.question.answer for s in QuestionStream(split_dir) if s.question.type == "binary" and s.question.answer
     )
-    return [answer for answer, _ in counts.most_common(n)] if n > 0 else []
+    return [answer for answer, _ in counts.most_common(n)]
 
 
 def training_vocabulary(shards: str | Path) -> dict:
@@ -356,7 +363,7 @@ def training_vocabulary(shards: str | Path) -> dict:
     label and the edge labels they never name as an action (grounding leaves the former alone;
     grounding and verb renaming never take the latter for an action), and its node labels and
     actions with what each is seen with (what translation renames an episode's unseen ones to)."""
-    train = f"{str(shards).rstrip('/')}/train"
+    train = train_split(shards)
 
     def answered() -> Iterator[QuestionSample]:  # streamed once per list: a full-size split never sits in memory
         return (s for s in QuestionStream(train) if s.question.answer)

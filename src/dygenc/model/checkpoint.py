@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from collections.abc import Iterable
 from pathlib import Path
 
 from safetensors.torch import load_file, save_file
@@ -23,6 +22,7 @@ from torch import Tensor
 
 from dygenc.data.embeddings import LabelTable
 from dygenc.data.prompts import GRAPH_END, GRAPH_START, PromptBuilder
+from dygenc.data.shards import split_texts
 from dygenc.errors import DataError, ParamsError
 from dygenc.io import atomic_dir, load_json, write_json
 from dygenc.model.config import ModelConfig
@@ -131,12 +131,12 @@ def save_alignment(out: str | os.PathLike, info: dict, weights: dict[str, Tensor
 
 
 def start_from_alignment(
-    model: DyGEnc, align_dir: str | os.PathLike, table: LabelTable, prompts: PromptBuilder, texts: Iterable[str]
+    model: DyGEnc, align_dir: str | os.PathLike, table: LabelTable, prompts: PromptBuilder, train_dir: str
 ) -> dict:
     """Hands stage 1 over to stage 2 (:meth:`DyGEnc.init_from_alignment`, the aligned projector's
-    map fitted on the short strings of ``texts``, the training split's: labels and answers, what soft
-    tokens stand for; no other split's string shapes a weight); returns stage 1's record. Weights trained for another graph path or text encoder are refused,
-    naming both sides."""
+    map fitted on the short strings of the training split ``train_dir``: labels and answers, what
+    soft tokens stand for; no other split's string shapes a weight); returns stage 1's record.
+    Weights trained for another graph path or text encoder are refused, naming both sides."""
     align_dir = Path(align_dir)
     info = load_json(align_dir / ALIGN_INFO)
     if not info.get("enabled"):
@@ -146,7 +146,7 @@ def start_from_alignment(
         raise DataError(
             f"stage 1 in {align_dir} used text encoder {info['text_encoder']!r}, the embeddings {table.encoder!r}"
         )
-    short = sorted({t for t in texts if len(t.split()) <= 4})
+    short = [t for t in split_texts(train_dir) if len(t.split()) <= 4]
     model.init_from_alignment(
         load_file(str(align_dir / ALIGN_WEIGHTS)), table.vectors[table.rows(short)], [prompts.plain(t) for t in short]
     )

@@ -91,15 +91,18 @@ class GraphPath(nn.Module):
         tokens = self.temporal(tokens, graphs.t_norm).masked_fill(padding.unsqueeze(-1), 0.0)
         return tokens, padding
 
-    def _pooling_rows(self, graphs: GraphBatch, question_emb: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def _pooling_rows(self, graphs: GraphBatch, question_emb: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
         """What question pooling reads per (node, question-frame) row: the node's state [R, d], the
-        question's embedding [R, q], the row's slot [R] and the node label's cosine to the question [R]
-        (the node features start with the label's embedding, in the question's space)."""
+        question's embedding [R, q], the row's slot [R] and, with the question prize, the node label's
+        cosine to the question [R] (the node features start with the label's embedding, in the
+        question's space; None without the prize)."""
         m = graphs.sequence.shape[1]
         h = self.encoder.node_states(graphs.x, graphs.edge_index, graphs.edge_attr)  # [N, d]
         question = question_emb[graphs.slot_index // m]
-        labels = graphs.x[graphs.slot_nodes, : question.shape[-1]]
-        prize = nn.functional.cosine_similarity(labels.float(), question.float(), dim=-1)
+        prize = None
+        if self.encoder.pool.prize_gate is not None:
+            labels = graphs.x[graphs.slot_nodes, : question.shape[-1]]
+            prize = nn.functional.cosine_similarity(labels.float(), question.float(), dim=-1)
         return h[graphs.slot_nodes], question, graphs.slot_index, prize
 
     @property

@@ -12,7 +12,7 @@ import lightning as L
 from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import LabelTable
-from dygenc.data.shards import closed_answers, shard_info
+from dygenc.data.shards import closed_answers, shard_info, train_split
 from dygenc.fitting import fit_alignment
 from dygenc.io import write_json
 from dygenc.model.checkpoint import save_alignment
@@ -54,7 +54,7 @@ def run(
         L.seed_everything(cfg.seed, workers=True)
         table, data = LabelTable.load(embeddings), shard_info(shards)
         feature_dim = table.dim + data["lap_pe_k"]
-        closed = closed_answers(f"{str(shards).rstrip('/')}/train", cfg.closed_answers)
+        closed = closed_answers(train_split(shards), cfg.closed_answers)
         dm = DyGEncDataModule(
             shards,
             batch_size=cfg.batch_size,

@@ -13,7 +13,7 @@ from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import LabelTable
 from dygenc.data.prompts import PromptBuilder, PromptLayouts
-from dygenc.data.shards import shard_info, split_texts, training_vocabulary
+from dygenc.data.shards import shard_info, train_split, training_vocabulary
 from dygenc.fitting import fit_resumable
 from dygenc.io import write_json
 from dygenc.model.checkpoint import build_model, save_model, start_from_alignment
@@ -67,8 +67,7 @@ def run(
     if runtime.gradient_checkpointing:
         enable_gradient_checkpointing(model.llm)
     prompts = PromptBuilder(tokenizer, params.model.system_prompt)
-    train_texts = split_texts(f"{str(shards).rstrip('/')}/train") if align else []
-    stage1 = start_from_alignment(model, align, table, prompts, train_texts) if align else {"enabled": False}
+    stage1 = start_from_alignment(model, align, table, prompts, train_split(shards)) if align else {"enabled": False}
     datamodule = DyGEncDataModule(
         shards,
         batch_size=t.micro_batch_size,
