@@ -49,6 +49,7 @@ model:
   llm: HuggingFaceTB/SmolLM2-135M-Instruct   # the packaged GGUF for this id; any HF causal-LM id or path
   temporal_encoding: rope       # none | rope | ape | te
   time_scale: 100.0             # normalized times [0, 1] become positions [0, time_scale]
+  anchor_time: true             # each frame's token also says where the event after the question's "before / after / while ..." lies (false: the paper)
   sequence_encoder: true        # the Q-Former; false: every graph token goes to the LLM
   num_query_tokens: 1           # k, the Q-Former's queries: soft tokens per question
   graph_dim: 192

@@ -5,7 +5,7 @@ import pytest
 import torch
 from conftest import TINY_MODEL, SampleData, project_params, save_tiny_llm
 
-from dygenc.data.batch import slot_labels
+from dygenc.data.batch import GraphBatch, slot_labels
 from dygenc.data.graphs import episode_labels
 from dygenc.data.prompts import AnswerDrafts, PromptBuilder
 from dygenc.errors import DataError, ParamsError
@@ -14,7 +14,7 @@ from dygenc.model.checkpoint import assert_same_architecture, build_model, load_
 from dygenc.model.graph_encoder import PRIZE_GAIN, GraphTransformer, QuestionPooling
 from dygenc.model.projector import Projector
 from dygenc.model.qformer import OFFSET_GAIN, QFormer
-from dygenc.model.temporal import RotaryTimeEncoding, build_temporal_encoding
+from dygenc.model.temporal import ANCHOR_GAIN, AnchorTime, RotaryTimeEncoding, build_temporal_encoding
 from dygenc.training import DyGEncModule, lr_multiplier
 
 
@@ -115,6 +115,48 @@ def test_the_question_prize_steers_pooling_and_rides_in_the_token():
     pooled_prize = torch.zeros(2).index_add(0, index, weights * prize)
     states = torch.zeros(2, 8).index_add(0, index, weights[:, None] * h)
     assert torch.allclose(tokens, states + pooled_prize[:, None] * prized.prize_token, atol=1e-5)
+
+
+def anchor_batch(has_anchor: bool) -> GraphBatch:
+    """One question over four frames (person -> object), the third frame's edge the anchor's match."""
+    basis = torch.eye(4)
+    person, cup, holding, looking = basis
+    x = torch.stack([person, cup] * 4)  # [8, 4]: each frame a person and a cup
+    edge_attr = torch.stack([looking, looking, holding, looking])  # [4, 4]: one edge per frame
+    anchor = (holding + cup) / 2  # "they held the cup"
+    return GraphBatch(
+        x=x,
+        edge_index=torch.tensor([[0, 2, 4, 6], [1, 3, 5, 7]]),
+        edge_attr=edge_attr,
+        node_graph=torch.tensor([0, 0, 1, 1, 2, 2, 3, 3]),
+        sequence=torch.tensor([[0, 1, 2, 3, -1]]),
+        t_norm=torch.tensor([[0.0, 0.3, 0.6, 1.0, 0.0]]),
+        slot_nodes=torch.arange(8),
+        slot_index=torch.tensor([0, 0, 1, 1, 2, 2, 3, 3]),
+        num_graphs=4,
+        head_emb=basis[:1],
+        anchor_emb=anchor[None] if has_anchor else torch.zeros(1, 4),
+        has_anchor=torch.tensor([has_anchor]),
+    )
+
+
+def test_the_anchor_time_places_each_frame_relative_to_the_anchor_event():
+    torch.manual_seed(0)
+    anchor_time = AnchorTime(6)
+    graphs, padding = anchor_batch(True), torch.tensor([[False] * 4 + [True]])
+    scores = AnchorTime.scores(graphs)
+    # cos(edge, anchor) + cos(cup, anchor): the holding frame scores highest
+    match, other = 2 * 2**-0.5, 2**-0.5
+    assert torch.allclose(scores[0, :4], torch.tensor([other, other, match, other]))
+    place = anchor_time(graphs, padding)[0]  # [5, 6]
+    after, on, before = anchor_time.directions
+    sharp = torch.softmax(ANCHOR_GAIN * scores[0, :4], dim=0)[2]
+    assert sharp > 0.99
+    # frames 0 and 1 precede the anchor, frame 2 holds it, frame 3 follows it; padding gains nothing
+    for frame, direction in ((0, after), (1, after), (2, on), (3, before)):
+        assert torch.allclose(place[frame], direction, atol=0.02)
+    assert torch.equal(place[4], torch.zeros(6))
+    assert torch.equal(anchor_time(anchor_batch(False), padding), torch.zeros(1, 5, 6))
 
 
 def test_a_null_key_lets_a_query_attend_to_no_frame():

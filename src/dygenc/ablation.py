@@ -69,6 +69,7 @@ GRIDS: dict[str, dict[str, dict]] = {
         "question-agnostic queries": {"model.qformer.question_aware": False, "model.qformer.frame_offsets": 0},
         "no frame offsets": {"model.qformer.frame_offsets": 0},
         "no null key": {"model.qformer.null_key": False},
+        "no anchor time": {"model.anchor_time": False},
         "no question prize": {"model.gnn.question_prize": False},
         "mean pooling": {"model.gnn.pooling": "mean", "model.gnn.question_prize": False},
         "no closed answers": {"align.closed_answers": 0},

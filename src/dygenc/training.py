@@ -114,14 +114,20 @@ class GraphAlignmentModule(L.LightningModule):
 
     @torch.no_grad()
     def accuracy_by_type(self, batches: Iterable[Batch]) -> dict[str, float]:
-        """Multiple-choice accuracy over ``batches`` (a whole split), per question type."""
+        """Multiple-choice accuracy over ``batches`` (a whole split), per question type and, for AGQA's
+        questions, per reasoning family and type (*action-recognition/sequencing binary*)."""
         self.eval()
         hits: dict[str, list[bool]] = defaultdict(list)
         for batch in batches:
             picked = choice_logits(self.scores(batch), batch).argmax(1).tolist()
             for record, choice, target in zip(batch.records, picked, batch.choice_target.tolist()):
-                if target >= 0:
-                    hits[record["type"] or "all"].append(choice == target)
+                if target < 0:
+                    continue
+                kind = record["type"] or "all"
+                hits[kind].append(choice == target)
+                family = (record.get("categories") or {}).get("global")
+                if family:
+                    hits[f"{'/'.join(family)} {kind}"].append(choice == target)
         return {name: sum(h) / len(h) for name, h in sorted(hits.items())}
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dygenc.data.clauses import clause_texts, split_anchor
 from dygenc.data.embeddings import LabelTable
 from dygenc.data.graphs import episode_labels, textualize
 from dygenc.data.prompts import AnswerDrafts, Continuations, PromptInput, PromptLayouts, TokenBatch
@@ -40,6 +41,10 @@ class GraphBatch:
     slot_nodes: Tensor  # [R] the nodes of each question's frames, question by question, frame by frame
     slot_index: Tensor  # [R] the (question * m + frame) slot of each of those nodes (question pooling)
     num_graphs: int  # G
+    # with the anchor time (dygenc.data.clauses): each question's head and anchor clause embeddings
+    head_emb: Tensor | None = None  # [B, D] the question itself where it has no anchor
+    anchor_emb: Tensor | None = None  # [B, D] zero where it has none
+    has_anchor: Tensor | None = None  # [B] bool
 
     def to(self, device) -> GraphBatch:
         return GraphBatch(**{k: v.to(device) if isinstance(v, Tensor) else v for k, v in vars(self).items()})
@@ -86,11 +91,12 @@ def sequence_text(sample: QuestionSample) -> str:
 
 
 def batch_texts(samples: Sequence[QuestionSample]) -> list[str]:
-    """Every string a collated batch of ``samples`` looks up: node and edge labels, questions,
-    answers and choices."""
+    """Every string a collated batch of ``samples`` looks up: node and edge labels, questions (and
+    their temporal clauses), answers and choices."""
     texts = [label for s in samples for f in s.frames for label in f.graph.nodes]
     texts += [label for s in samples for f in s.frames for *_, label in f.graph.edges]
     texts += [t for s in samples for t in (s.question.question, s.question.answer, *s.question.choices) if t]
+    texts += [t for s in samples for t in clause_texts(s.question.question)]
     return list(dict.fromkeys(texts))
 
 
@@ -116,9 +122,10 @@ def flip_pe_signs(samples: Sequence[QuestionSample]) -> list[QuestionSample]:
     return out
 
 
-def graph_batch(samples: Sequence[QuestionSample], table: LabelTable) -> GraphBatch:
+def graph_batch(samples: Sequence[QuestionSample], table: LabelTable, anchors: bool = False) -> GraphBatch:
     """Each distinct graph of the batch once (an episode's questions share their key frames), the
-    Laplacian PE of its first question, and every question's sequence of them."""
+    Laplacian PE of its first question, and every question's sequence of them; with ``anchors``, the
+    embeddings of each question's head and anchor clauses too."""
     graph_of: dict[tuple, int] = {}
     first_node: list[int] = []  # of each distinct graph
     slot_nodes, slot_index = [], []
@@ -146,6 +153,16 @@ def graph_batch(samples: Sequence[QuestionSample], table: LabelTable) -> GraphBa
             slot_nodes += range(start, start + len(graph.nodes))
             slot_index += [b * m + slot] * len(graph.nodes)
     pe = torch.from_numpy(np.concatenate(pes))
+    clauses = {}
+    if anchors:
+        heads, anchor_texts = zip(*(split_anchor(s.question.question) for s in samples))
+        has_anchor = torch.tensor([bool(a) for a in anchor_texts])
+        anchor_emb = _vectors(table, [a or h for h, a in zip(heads, anchor_texts)], samples)
+        clauses = {
+            "head_emb": _vectors(table, list(heads), samples),
+            "anchor_emb": anchor_emb * has_anchor.unsqueeze(-1).to(anchor_emb.dtype),
+            "has_anchor": has_anchor,
+        }
     return GraphBatch(
         x=torch.cat([_vectors(table, node_labels, samples), pe], dim=1),
         edge_index=torch.tensor(edges, dtype=torch.long).reshape(-1, 2).t().contiguous(),
@@ -156,6 +173,7 @@ def graph_batch(samples: Sequence[QuestionSample], table: LabelTable) -> GraphBa
         slot_nodes=torch.tensor(slot_nodes, dtype=torch.long),
         slot_index=torch.tensor(slot_index, dtype=torch.long),
         num_graphs=len(graph_of),
+        **clauses,
     )
 
 
@@ -220,7 +238,7 @@ class Collator:
             choice_target=torch.tensor(
                 [r.index(a) if a in r else -1 for r, a in zip(rows, answer_index)], dtype=torch.long
             ),
-            graphs=graph_batch(samples, self.table) if self.model.uses_graph_encoder else None,
+            graphs=graph_batch(samples, self.table, self.model.anchor_time) if self.model.uses_graph_encoder else None,
             records=[record(s) for s in samples],
             **layouts,
         )

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dygenc.data.clauses import clause_texts
 from dygenc.data.embeddings import laplacian_pe
 from dygenc.data.graphs import (
     Episode,
@@ -218,12 +219,12 @@ def train_split(shards: str | Path) -> str:
 
 def episode_texts(episode: Episode) -> tuple[list[str], list[str]]:
     """(label occurrences, question-side strings) of an episode: node and edge labels, and the
-    questions, answers and choices."""
+    questions (with their temporal clauses), answers and choices."""
     labels = [label for f in episode.frames for label in f.graph.nodes]
     labels += [label for f in episode.frames for _, _, label in f.graph.edges]
     questions = []
     for q in episode.questions:
-        questions.append(q.question)
+        questions += [q.question, *clause_texts(q.question)]
         questions += [q.answer] if q.answer else []
         questions += q.choices
     return labels, questions

@@ -58,6 +58,7 @@ class ModelConfig:
     llm: str
     temporal_encoding: str
     time_scale: float
+    anchor_time: bool
     sequence_encoder: bool
     num_query_tokens: int
     graph_dim: int
@@ -103,6 +104,7 @@ GRAPH_PATH_KEYS = (
     "variant",
     "temporal_encoding",
     "time_scale",
+    "anchor_time",
     "sequence_encoder",
     "num_query_tokens",
     "graph_dim",

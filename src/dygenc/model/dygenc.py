@@ -29,7 +29,7 @@ from dygenc.model.llm import Prefix, continuation_logprobs, greedy_decode, text_
 from dygenc.model.llm import prefill as prefill_llm
 from dygenc.model.projector import Projector
 from dygenc.model.qformer import QFormer
-from dygenc.model.temporal import build_temporal_encoding
+from dygenc.model.temporal import AnchorTime, build_temporal_encoding
 
 
 @dataclass
@@ -57,6 +57,7 @@ class GraphPath(nn.Module):
             question_prize=g.question_prize,
         )
         self.temporal = build_temporal_encoding(config.temporal_encoding, config.graph_dim, config.time_scale)
+        self.anchor_time = AnchorTime(config.graph_dim) if config.anchor_time else None
         self.sequence_encoder = (
             QFormer(
                 dim=config.graph_dim,
@@ -74,7 +75,7 @@ class GraphPath(nn.Module):
         )
 
     def reset_parameters(self) -> None:
-        for module in (self.encoder, self.temporal, self.sequence_encoder):
+        for module in (self.encoder, self.temporal, self.anchor_time, self.sequence_encoder):
             if hasattr(module, "reset_parameters"):
                 module.reset_parameters()
 
@@ -89,20 +90,24 @@ class GraphPath(nn.Module):
             h = self.encoder(graphs.x, graphs.edge_index, graphs.edge_attr, graphs.node_graph, graphs.num_graphs)
             tokens = h[graphs.sequence.clamp(min=0)]  # [B, m, d]
         tokens = self.temporal(tokens, graphs.t_norm).masked_fill(padding.unsqueeze(-1), 0.0)
+        if self.anchor_time is not None:  # after the clock: RoPE would turn the anchor's directions
+            tokens = tokens + self.anchor_time(graphs, padding).to(tokens.dtype)
         return tokens, padding
 
     def _pooling_rows(self, graphs: GraphBatch, question_emb: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
         """What question pooling reads per (node, question-frame) row: the node's state [R, d], the
         question's embedding [R, q], the row's slot [R] and, with the question prize, the node label's
         cosine to the question [R] (the node features start with the label's embedding, in the
-        question's space; None without the prize)."""
+        question's space; None without the prize). With the anchor time the prize reads the question's
+        head clause: the anchor's own objects are the anchor time's to find."""
         m = graphs.sequence.shape[1]
         h = self.encoder.node_states(graphs.x, graphs.edge_index, graphs.edge_attr)  # [N, d]
         question = question_emb[graphs.slot_index // m]
         prize = None
         if self.encoder.pool.prize_gate is not None:
+            named = question if graphs.head_emb is None else graphs.head_emb[graphs.slot_index // m]
             labels = graphs.x[graphs.slot_nodes, : question.shape[-1]]
-            prize = nn.functional.cosine_similarity(labels.float(), question.float(), dim=-1)
+            prize = nn.functional.cosine_similarity(labels.float(), named.float(), dim=-1)
         return h[graphs.slot_nodes], question, graphs.slot_index, prize
 
     @property

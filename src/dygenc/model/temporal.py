@@ -3,14 +3,23 @@
 All share ``forward(tokens [B, m, d], t [B, m]) -> [B, m, d]``. Times are scaled by ``time_scale``
 (positions 0..time_scale, ``model.time_scale``) so that the encodings separate frames that are close
 in time.
+
+:class:`AnchorTime` is not one of them: it places each frame relative to the event a question's
+temporal clause names, not on the clock.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
+from torch_geometric.utils import scatter
 
+from dygenc.data.batch import GraphBatch
 from dygenc.errors import ParamsError
+
+# Anchor scores are sums of two cosines, a match a few tenths above the rest: the gain makes the
+# softmax over frames pick the matching frames from the start (as the pooling's prize gain)
+ANCHOR_GAIN = 30.0
 
 
 def _frequencies(dim: int, base: float = 10000.0) -> Tensor:
@@ -75,6 +84,52 @@ class NoTimeEncoding(nn.Module):
 
     def forward(self, tokens: Tensor, t: Tensor) -> Tensor:
         return tokens
+
+
+class AnchorTime(nn.Module):
+    """Where each frame lies relative to the anchor, the event after a question's *before*, *after*,
+    *while* ... (:mod:`dygenc.data.clauses`).
+
+    Each edge of a frame scores the text cosines of its label and of its target node's label to the
+    anchor clause (*they held the towel*: a *holding* edge to the towel); a frame scores its best
+    edge. A softmax over the question's frames locates the anchor, and each frame's token gains how
+    much of the anchor lies after it, on it and before it, along three learned directions. *Did they
+    open the door before or after ...?* is then read off the frame where the door opens, and *What
+    did they do after ...?* off the frames the anchor precedes, instead of comparing two times that
+    the Q-Former's queries would first have to find. Questions without an anchor gain nothing.
+
+    ``forward(graphs, padding [B, m]) -> [B, m, d]``, zero at padding.
+    """
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.sharpness = nn.Parameter(torch.empty(1))
+        self.directions = nn.Parameter(torch.empty(3, dim))  # anchor after, on, before the frame
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.ones_(self.sharpness)
+        nn.init.normal_(self.directions)
+
+    @staticmethod
+    def scores(graphs: GraphBatch) -> Tensor:
+        """[B, m] each question-frame's best edge: cos(edge label, anchor) + cos(target label, anchor)."""
+        dim = graphs.anchor_emb.shape[-1]
+        anchor = nn.functional.normalize(graphs.anchor_emb.float(), dim=-1)  # [B, D]
+        edges = nn.functional.normalize(graphs.edge_attr[:, :dim].float(), dim=-1)  # [E, D]
+        targets = nn.functional.normalize(graphs.x[graphs.edge_index[1], :dim].float(), dim=-1)  # [E, D]
+        per_edge = (edges + targets) @ anchor.T  # [E, B]
+        graph_of_edge = graphs.node_graph[graphs.edge_index[0]]
+        per_graph = scatter(per_edge, graph_of_edge, dim=0, dim_size=graphs.num_graphs, reduce="max")  # [G, B]
+        return per_graph.T.gather(1, graphs.sequence.clamp(min=0))
+
+    def forward(self, graphs: GraphBatch, padding: Tensor) -> Tensor:
+        logits = (ANCHOR_GAIN * self.sharpness * self.scores(graphs)).masked_fill(padding, float("-inf"))
+        on = torch.softmax(logits, dim=-1).nan_to_num()  # [B, m]
+        up_to = on.cumsum(dim=-1)
+        place = torch.stack([1.0 - up_to, on, up_to - on], dim=-1)  # [B, m, 3]: after, on, before the frame
+        place = place * graphs.has_anchor[:, None, None].to(place.dtype)
+        return (place @ self.directions).masked_fill(padding.unsqueeze(-1), 0.0)
 
 
 TEMPORAL_ENCODINGS: dict[str, type[nn.Module]] = {
