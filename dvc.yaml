@@ -8,6 +8,7 @@ stages:
       - data
       - src/dygenc/cli.py
       - src/dygenc/data/agqa.py
+      - src/dygenc/data/clauses.py
       - src/dygenc/data/embeddings.py   # Laplacian PE
       - src/dygenc/data/episodes.py
       - src/dygenc/data/graphs.py
@@ -31,6 +32,7 @@ stages:
     deps:
       - artifacts/shards
       - src/dygenc/cli.py
+      - src/dygenc/data/clauses.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/shards.py
@@ -53,6 +55,7 @@ stages:
       - artifacts/embeddings
       - src/dygenc/cli.py
       - src/dygenc/data/batch.py
+      - src/dygenc/data/clauses.py
       - src/dygenc/data/datamodule.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
@@ -79,6 +82,7 @@ stages:
       - model.variant
       - model.temporal_encoding
       - model.time_scale
+      - model.anchor_time
       - model.sequence_encoder
       - model.num_query_tokens
       - model.graph_dim
@@ -105,6 +109,7 @@ stages:
       - artifacts/align
       - src/dygenc/cli.py
       - src/dygenc/data/batch.py
+      - src/dygenc/data/clauses.py
       - src/dygenc/data/datamodule.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
@@ -145,6 +150,7 @@ stages:
       - src/dygenc/answering.py
       - src/dygenc/cli.py
       - src/dygenc/data/batch.py
+      - src/dygenc/data/clauses.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/episodes.py
       - src/dygenc/data/graphs.py
@@ -214,6 +220,7 @@ stages:
       - src/dygenc/answering.py
       - src/dygenc/cli.py
       - src/dygenc/data/batch.py
+      - src/dygenc/data/clauses.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/episodes.py
       - src/dygenc/data/graphs.py

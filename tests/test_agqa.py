@@ -156,6 +156,17 @@ def test_agqa_reader_links_the_person_to_objects_and_selects_grounded_frames(tmp
     }
 
 
+def test_agqa_novel_compositions_are_a_category(tmp_path):
+    qa = {
+        "q1": question({"X-X": []}, novel_comp=1),
+        "q2": question({"X-X": []}, novel_comp=0),
+        "q3": question({"X-X": []}),
+    }
+    (episode,) = read_agqa(write_agqa(tmp_path, qa=qa), "train", DropCounts())
+    found = {q.question_id: q.categories.get("novel_comp") for q in episode.questions}
+    assert found == {"q1": ["novel composition"], "q2": ["seen composition"], "q3": None}
+
+
 def test_agqa_vertex_that_points_nowhere_is_named(tmp_path):
     graphs = stsgs()
     graphs["VID1"]["r7/000010"]["objects"] = ["o5/000010"]
@@ -312,6 +323,10 @@ def write_questions(root, text):
             r"train_balanced.txt question q1: field 'question' is int, not a string",
         ),
         ('{"q1": [1]}', r"train_balanced.txt question q1: expected a question object, found list"),
+        (
+            '{"q1": {"question": "Q?", "answer": "a", "video_id": "VID1", "novel_comp": "yes"}}',
+            r"train_balanced.txt question q1: field 'novel_comp' is 'yes', not 0 or 1",
+        ),
         (
             '{"q1": {"question": "Q?", "answer": "a", "video_id": "VID1", "sg_grounding": ["000010"]}}',
             r"train_balanced.txt question q1: field 'sg_grounding' must map spans to lists of vertex ids",

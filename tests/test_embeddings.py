@@ -85,8 +85,45 @@ def test_laplacian_pe_is_the_same_on_every_call_whatever_the_random_state():
 
     graph = Graph(tuple("abcdef"), ((0, 1, "r"), (1, 2, "r"), (2, 3, "r"), (1, 4, "r"), (4, 5, "r")))
     first = laplacian_pe(graph, 4)
-    for seed in range(8):  # PyG flips each eigenvector's sign at random
+    for seed in range(8):
         torch.manual_seed(seed)
+        np.random.seed(seed)
         assert np.array_equal(laplacian_pe(graph, 4), first)
-    largest = first[np.abs(first).argmax(axis=0), np.arange(4)]
-    assert (largest > 0).all()
+
+
+def star(objects: int) -> Graph:
+    """A person and the objects it relates to: an (objects - 1)-fold eigenvalue."""
+    return Graph(("person", *(f"o{i}" for i in range(objects))), tuple((0, i + 1, "r") for i in range(objects)))
+
+
+@pytest.mark.parametrize(
+    "graph",
+    [star(5), star(2), chain(8), Graph(tuple("abcdef"), ((0, 1, "r"), (0, 2, "r"), (3, 4, "r"), (3, 5, "r")))],
+    ids=["star", "pair", "chain", "two stars"],
+)
+def test_laplacian_pe_does_not_depend_on_the_eigensolvers_basis(graph, monkeypatch):
+    """Another LAPACK returns another basis of a degenerate eigenspace and other signs: here a
+    random rotation within each eigenspace and random signs stand in for it. The stored bytes are
+    the same."""
+    expected = laplacian_pe(graph, 4)
+    eigh = np.linalg.eigh
+    rng = np.random.default_rng(0)
+
+    def another_solver(matrix):
+        values, vectors = eigh(matrix)
+        vectors = vectors.copy()
+        start = 0
+        while start < len(values):
+            stop = start + 1
+            while stop < len(values) and values[stop] - values[stop - 1] < 1e-9:
+                stop += 1
+            rotation, _ = np.linalg.qr(rng.normal(size=(stop - start, stop - start)))
+            vectors[:, start:stop] = vectors[:, start:stop] @ rotation * rng.choice([-1.0, 1.0], stop - start)
+            start = stop
+        return values + rng.normal(scale=1e-13, size=len(values)), vectors
+
+    monkeypatch.setattr(np.linalg, "eigh", another_solver)
+    for _ in range(5):
+        pe = laplacian_pe(graph, 4)
+        assert pe.tobytes() == expected.tobytes()
+    assert np.allclose(pe.T @ pe, np.diag((np.abs(pe).sum(0) > 0).astype(float)), atol=1e-5)

@@ -68,7 +68,13 @@ def test_agqa_table_counts_a_question_in_every_category_it_lists():
                 "no",
                 "yes",
                 "binary",
-                {"global": ["exists"], "semantic": ["relation"], "structural": ["verify"], "ans_type": ["binary"]},
+                {
+                    "global": ["exists"],
+                    "semantic": ["relation"],
+                    "structural": ["verify"],
+                    "ans_type": ["binary"],
+                    "novel_comp": ["novel composition"],
+                },
             ),
             (
                 "a cup",
@@ -89,6 +95,7 @@ def test_agqa_table_counts_a_question_in_every_category_it_lists():
     assert table["semantic"] == {"object": 1.0, "relation": 0.0}
     assert table["structural"] == {"query": 1.0, "verify": 0.5}
     assert table["ans_type"] == {"binary": 0.5, "open": 1.0}
+    assert table["novel_comp"] == {"novel composition": 0.0}
     assert table["all"] == pytest.approx(2 / 3)
     assert accuracy_by_type(rows) == table
 

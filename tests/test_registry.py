@@ -417,6 +417,23 @@ def test_serving_answers_and_survives_bad_requests(saved_model, store, tmp_path)
     assert post({"dataframe_records": [{"episode": episode()}]}).status_code == 200  # still serving
 
 
+def test_explain_says_where_the_anchor_clause_was_found(saved_model):
+    from dygenc.answering import Answerer, AnswerSettings
+
+    model_dir, params = saved_model
+    answerer = Answerer(model_dir, AnswerSettings.from_params(params))
+    asked = ["What did the person do after they switched on the espresso machine?", "Which object did they hold?"]
+    anchored, plain = answerer.answer_episode(fetching(), asked, explain=True)
+    assert plain["explanation"]["anchor"] is None
+    anchor = anchored["explanation"]["anchor"]
+    assert anchor["clause"] == "they switched on the espresso machine"
+    # the switching-on edge to the espresso machine is the first frame's, whatever the weights learned
+    (sample, _) = answerer.episode_questions(fetching(), asked, "test")
+    assert anchor["frames"][0]["frame_id"] == sample.frames[0].frame_id
+    weights = [f["weight"] for f in anchor["frames"]]
+    assert weights == sorted(weights, reverse=True) and weights[0] > 0.5 and sum(weights) <= 1 + 1e-3
+
+
 def test_the_explanation_line_names_the_node_the_action_and_the_attended_frames():
     from dygenc.commands.answer import explanation_line
 
@@ -429,3 +446,7 @@ def test_the_explanation_line_names_the_node_the_action_and_the_attended_frames(
     )
     kept_verb = {"node": node, "action": None, "attended_frames": []}
     assert explanation_line(kept_verb) == "node 'pillow' (cosine 1.00) in frames 10#1, 30#2; attended frames: none"
+    anchored = {**kept_verb, "anchor": {"clause": "they hid the pillow", "frames": [{"frame_id": "30", "weight": 0.9}]}}
+    assert explanation_line(anchored) == (
+        "node 'pillow' (cosine 1.00) in frames 10#1, 30#2; attended frames: none; 'they hid the pillow' in frames 30 (0.90)"
+    )

@@ -29,6 +29,7 @@ FIGURES = {
     "agqa_bin": "AGQA-format binary questions (yes / no, before / after)",
     "agqa_open": "AGQA-format open questions (an object, an action, a relation)",
     "agqa_shuf": "AGQA-format binary questions with another episode's graphs (chance 0.5)",
+    "agqa_novel": "AGQA-format questions about relation-object pairs no training question names (`novel_comp`)",
     "reworded": "the AGQA-format test questions in wordings no training question has (`test_novel_phrasing`)",
 }
 TIMES = {"train_s": "stage-2 training time", "eval_s": "evaluation time, every split"}

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from dygenc.data.batch import Batch, Collator, batch_texts
+from dygenc.data.clauses import split_anchor
 from dygenc.data.embeddings import Embedder, LabelTable, laplacian_pe, table_of
 from dygenc.data.episodes import parse_episode
 from dygenc.data.graphs import DropCounts, Question, assemble_episode, episode_labels
@@ -84,6 +85,7 @@ class Answer:
     tokens: int  # generated tokens, the end-of-turn marker excluded
     choice: int | None = None  # the best-scoring choice, where choices were scored
     attended_frames: list[dict] = field(default_factory=list)  # where explained: the frames attended most
+    anchor_frames: list[dict] = field(default_factory=list)  # where explained: the frames the anchor was found in
 
 
 class Answerer:
@@ -184,6 +186,7 @@ class Answerer:
                 prefix=prefix if self.greedy_loop else None,
             )
             attended = self.attended_frames(batch, samples) if explain else [[] for _ in samples]
+            anchors = self.anchor_frames(batch, samples) if explain else [[] for _ in samples]
         generated = self.prompts.decode(ids)
         lengths = [next((i for i, t in enumerate(r) if t in self.prompts.stop_ids), len(r)) for r in ids.tolist()]
         pointer = shares if grounding_points else None
@@ -202,6 +205,7 @@ class Answerer:
                     tokens=lengths[i],
                     choice=chosen[i],
                     attended_frames=attended[i],
+                    anchor_frames=anchors[i],
                 )
             )
         return out
@@ -220,8 +224,9 @@ class Answerer:
         (the episode label it names, its cosine, the frames it appears in and its node id in each;
         null without labels), ``action`` (the action edge its verb was given, null where it kept
         its verb), ``attended_frames`` (frame ids and Q-Former attention weights, highest first;
-        empty without a Q-Former) and ``translated`` (the episode's labels the model was asked in
-        training labels)."""
+        empty without a Q-Former), ``anchor`` (the question's anchor clause and the frames the anchor
+        time found it in, highest first; null without an anchor or the anchor time) and
+        ``translated`` (the episode's labels the model was asked in training labels)."""
         samples = self.episode_questions(episode, questions, where)
         table = None
         if self.settings.retrieval.enabled if retrieval is None else retrieval:
@@ -239,6 +244,9 @@ class Answerer:
                     "node": answer.node.located(sample.frames) if answer.node else None,
                     "action": action.located(sample.frames) if action else None,
                     "attended_frames": answer.attended_frames,
+                    "anchor": {"clause": split_anchor(sample.question.question)[1], "frames": answer.anchor_frames}
+                    if answer.anchor_frames
+                    else None,
                     "translated": {"objects": answer.translation.objects, "actions": answer.translation.actions},
                 }
             out.append(record)
@@ -274,12 +282,26 @@ class Answerer:
             return [[] for _ in samples]
         attention = graph_path(batch.graphs, batch.question_emb, return_attention=True).attention
         weights = torch.stack([a.float() for a in attention]).mean(dim=(0, 2, 3)).cpu()  # [B, m]
-        out = []
-        for row, s in zip(weights, samples):
-            row = row[: len(s.frames)]
-            top = torch.argsort(row, descending=True)[: self.ATTENDED_FRAMES].tolist()
-            out.append([{"frame_id": s.frames[i].frame_id, "weight": round(float(row[i]), 4)} for i in top])
-        return out
+        return [self._top_frames(row, s) for row, s in zip(weights, samples)]
+
+    @torch.no_grad()
+    def anchor_frames(self, batch: Batch, samples: Sequence[QuestionSample]) -> list[list[dict]]:
+        """Per question the frames the anchor time located its anchor clause in (``{"frame_id",
+        "weight"}``, highest first); empty for a question without one."""
+        graph_path = self.model.graph_path
+        if graph_path is None or graph_path.anchor_time is None:
+            return [[] for _ in samples]
+        graphs = batch.graphs
+        located = graph_path.anchor_time.locate(graphs, graphs.sequence < 0).float().cpu()  # [B, m]
+        return [
+            self._top_frames(row, s) if has else [] for row, s, has in zip(located, samples, graphs.has_anchor.tolist())
+        ]
+
+    def _top_frames(self, weights: torch.Tensor, sample: QuestionSample) -> list[dict]:
+        """The ``ATTENDED_FRAMES`` frames of ``sample`` that ``weights`` [m] weighs most, highest first."""
+        weights = weights[: len(sample.frames)]
+        top = torch.argsort(weights, descending=True)[: self.ATTENDED_FRAMES].tolist()
+        return [{"frame_id": sample.frames[i].frame_id, "weight": round(float(weights[i]), 4)} for i in top]
 
 
 def choice_scores(

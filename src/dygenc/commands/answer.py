@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--explain",
         action="store_true",
         help="with each answer, the episode node it names (label, frames, node ids), the action edge its verb "
-        "was grounded in, the frames attended most and the episode's labels asked about in training labels",
+        "was grounded in, the frames attended most, the frames the question's anchor clause was found in and the "
+        "episode's labels asked about in training labels",
     )
     parser.add_argument("--format", choices=("text", "jsonl"), default="text")
 
@@ -52,8 +53,8 @@ def main(args: argparse.Namespace, params: Params) -> None:
 
 def explanation_line(explanation: dict) -> str:
     """One line: the node the answer names (label, cosine, node id per frame), the action its verb was
-    grounded in (if it was), the frames attended and the episode's labels the model was asked about
-    in training labels (if any)."""
+    grounded in (if it was), the frames attended, where the question's anchor clause was found (if it
+    has one) and the episode's labels the model was asked about in training labels (if any)."""
     node, action = explanation["node"], explanation.get("action")
     named = (
         f"node {node['label']!r} (cosine {node['similarity']:.2f}) in frames "
@@ -68,4 +69,11 @@ def explanation_line(explanation: dict) -> str:
         f"{own} as {known!r}" for kind in ("objects", "actions") for own, known in translated.get(kind, {}).items()
     ]
     asked = f"; asked with {', '.join(pairs)}" if pairs else ""
-    return f"{named}{acted}; attended frames: {attended or 'none'}{asked}"
+    anchor = explanation.get("anchor")
+    anchored = (
+        f"; {anchor['clause']!r} in frames "
+        + ", ".join(f"{f['frame_id']} ({f['weight']:.2f})" for f in anchor["frames"])
+        if anchor
+        else ""
+    )
+    return f"{named}{acted}; attended frames: {attended or 'none'}{anchored}{asked}"

@@ -57,6 +57,8 @@ from dygenc.io import load_json
 PERSON = "o1"
 RELATION_KINDS = ("attention", "contact", "spatial", "verb")
 CATEGORY_FIELDS = ("global", "semantic", "structural", "ans_type")
+# AGQA's 0 / 1 field for a question about a composition no training question has, as a category
+NOVEL_COMP = {0: "seen composition", 1: "novel composition"}
 VIDEOS_PER_BUCKET = 64  # the unit of parallel work: a few thousand questions
 SPILL_RECORDS = 1024  # questions a bucket buffers before appending them to its file
 _FRAME_ID = re.compile(r"^\d{6}$")
@@ -251,7 +253,7 @@ def grounded_frames(grounding: dict | None, actions: dict[str, list[str]], where
 
 
 # the fields of a question record the episodes use: only these are spilled
-_USED_FIELDS = ("question", "answer", "video_id", "sg_grounding", *CATEGORY_FIELDS)
+_USED_FIELDS = ("question", "answer", "video_id", "sg_grounding", *CATEGORY_FIELDS, "novel_comp")
 
 
 def parse_question(qid: str, record: dict, where: str) -> tuple[Question, str, dict | None]:
@@ -274,6 +276,10 @@ def parse_question(qid: str, record: dict, where: str) -> tuple[Question, str, d
         value = record.get(name)
         if value:
             categories[name] = [str(v) for v in value] if isinstance(value, list) else [str(value)]
+    if record.get("novel_comp") is not None:
+        if record["novel_comp"] not in NOVEL_COMP or isinstance(record["novel_comp"], float):
+            raise DataError(f"{where}: field 'novel_comp' is {record['novel_comp']!r}, not 0 or 1")
+        categories["novel_comp"] = [NOVEL_COMP[int(record["novel_comp"])]]
     question = Question(
         question_id=str(qid),
         question=record["question"],

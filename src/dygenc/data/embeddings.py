@@ -203,14 +203,52 @@ def table_of(texts: Iterable[str], embedder: Embedder, known: LabelTable | None 
     return LabelTable(embedder.encoder_name, texts, vectors, embedder.dtype)
 
 
+# Eigenvalues closer than this are one eigenspace (the spectra of small graphs are either exactly
+# degenerate, to rounding error, or a few hundredths apart)
+EIGENSPACE_TOL = 1e-6
+# What prepare stores: float64 results rounded far above their rounding error, so that another CPU's
+# LAPACK, whose last bits differ, stores the same bytes
+PE_DECIMALS = 6
+
+
+def canonical_eigenbasis(values: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """[n, n] an orthonormal eigenbasis, eigenvalues ascending, that depends on the eigenspaces only,
+    not on the basis an eigensolver returned (``values`` [n] ascending, ``vectors`` [n, n] its columns).
+
+    A degenerate eigenspace has no preferred basis: the solver's is an accident of its arithmetic (the
+    star graph of a person and m objects has an (m - 1)-fold eigenvalue). Within each eigenspace, the
+    projections P e_j of the nodes' unit vectors, by decreasing norm (ties in node order), are
+    orthonormalized (Gram-Schmidt, skipping those already spanned); each vector is then positive at
+    its own node, which also fixes the sign a solver leaves open."""
+    n = len(values)
+    columns, start = [], 0
+    while start < n:
+        stop = start + 1
+        while stop < n and values[stop] - values[stop - 1] < EIGENSPACE_TOL:
+            stop += 1
+        space = vectors[:, start:stop]
+        projector = space @ space.T  # [n, n], the same whatever basis spans the space
+        order = sorted(range(n), key=lambda j: (-round(float(projector[j, j]), 9), j))
+        found: list[np.ndarray] = []
+        for j in order:
+            residual = projector[:, j] - sum(((u @ projector[:, j]) * u for u in found), np.zeros(n))
+            norm = float(np.linalg.norm(residual))
+            if norm > EIGENSPACE_TOL:
+                found.append(residual / norm)
+            if len(found) == stop - start:
+                break
+        columns += found
+        start = stop
+    return np.stack(columns, axis=1)
+
+
 def laplacian_pe(graph: Graph, k: int) -> np.ndarray:
-    """[num_nodes, k] Laplacian eigenvector PE of the undirected graph, zero-padded when the graph has
-    fewer than k + 1 nodes (PyG's AddLaplacianEigenvectorPE). An eigenvector's sign is arbitrary and
-    PyG draws it at random: each is turned so that its largest entry is positive, so that a graph
-    gets the same PE when it is prepared for training and when a robot asks about it."""
-    from torch_geometric.data import Data
-    from torch_geometric.transforms import AddLaplacianEigenvectorPE
-    from torch_geometric.utils import to_undirected
+    """[num_nodes, k] Laplacian eigenvector PE of the undirected graph: the eigenvectors of the
+    symmetric normalized Laplacian after the trivial one, as PyG's AddLaplacianEigenvectorPE takes
+    them, zero-padded when the graph has fewer than k + 1 nodes. Computed in float64 in the
+    :func:`canonical_eigenbasis` and rounded to ``PE_DECIMALS``: a graph gets the same PE, to the
+    byte, when it is prepared for training, when a robot asks about it and on another machine."""
+    from torch_geometric.utils import get_laplacian, to_undirected
 
     n = len(graph.nodes)
     pe = np.zeros((n, k), dtype=np.float32)
@@ -218,9 +256,12 @@ def laplacian_pe(graph: Graph, k: int) -> np.ndarray:
         return pe
     edge_index = torch.tensor([[s for s, _, _ in graph.edges], [t for _, t, _ in graph.edges]], dtype=torch.long)
     edge_index = to_undirected(edge_index, num_nodes=n)
+    ones = torch.ones(edge_index.shape[1], dtype=torch.float64)
+    index, weight = get_laplacian(edge_index, ones, normalization="sym", num_nodes=n)
+    laplacian = np.zeros((n, n))
+    np.add.at(laplacian, (index[0].numpy(), index[1].numpy()), weight.numpy())
+    values, vectors = np.linalg.eigh(laplacian)
     width = min(k, n - 1)
-    data = AddLaplacianEigenvectorPE(width, is_undirected=True)(Data(edge_index=edge_index, num_nodes=n))
-    vectors = data.laplacian_eigenvector_pe.numpy()
-    largest = vectors[np.abs(vectors).argmax(axis=0), np.arange(width)]
-    pe[:, :width] = vectors * np.where(largest < 0, -1.0, 1.0)
+    # + 0.0: a rounded -1e-17 is -0.0, whose bytes are not 0.0's
+    pe[:, :width] = np.round(canonical_eigenbasis(values, vectors)[:, 1 : width + 1], PE_DECIMALS) + 0.0
     return pe

@@ -1,7 +1,7 @@
 """The metrics of an answer, their tables as the papers report them, and the open-answer text metrics.
 
 A prediction record is a dict with at least ``answer``, ``prediction`` and ``type``, ``choices``,
-for AGQA ``categories`` (``global``, ``semantic``, ``structural``, ``ans_type``), and where the data has
+for AGQA ``categories`` (``global``, ``semantic``, ``structural``, ``ans_type``, ``novel_comp``), and where the data has
 choices ``mc_choice`` (the choice the model scores highest). A question counts in every category it
 lists. Per record (:func:`mark`):
 
@@ -35,7 +35,7 @@ AGQA_REASONING = (
     "duration-comparison",
     "action-recognition",
 )
-AGQA_GROUPS = ("global", "semantic", "structural", "ans_type")
+AGQA_GROUPS = ("global", "semantic", "structural", "ans_type", "novel_comp")
 METRICS_DIR = Path(__file__).resolve().parent / "metrics"
 # STAR's question ids name their template: Sequence_T3_2101 -> Sequence_T3
 STAR_TEMPLATE = re.compile(rf"^((?:{'|'.join(STAR_TYPES)})_T\d+)_")
@@ -96,7 +96,8 @@ def star_table(records: list[dict], key: str = "correct") -> dict[str, float]:
 
 
 def agqa_table(records: list[dict], key: str = "correct") -> dict[str, dict[str, float] | float]:
-    """Paper Table V: per reasoning category, semantic, structural, binary / open, and all."""
+    """Paper Table V: per reasoning category, semantic, structural, binary / open, and all; and
+    AGQA's novel compositions beside the seen ones."""
     table: dict = {}
     for group in AGQA_GROUPS:
         values = accuracy_by(records, lambda r, g=group: (r.get("categories") or {}).get(g, []), key)

@@ -17,9 +17,9 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
     """The figures a terminal shows at a glance (short names: `dvc metrics show` prints one column
     each): on the reported split (test) accuracy, multiple-choice accuracy and accuracy with another
     episode's graphs; the open-vocabulary test splits' accuracy; on the AGQA-format test split
-    accuracy overall, binary, open and binary with another episode's graphs, and its questions in
-    held-out wordings; training and evaluation time. Per type figures and the compression stay in
-    ``metrics/eval.json``."""
+    accuracy overall, binary, open, binary with another episode's graphs and on AGQA's novel
+    compositions (where it has them), and its questions in held-out wordings; training and
+    evaluation time. Per type figures and the compression stay in ``metrics/eval.json``."""
     split = result[result["split"]]
     out = {
         "accuracy": split["metrics"]["accuracy"],
@@ -38,6 +38,8 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
             "agqa_open": by_type["ans_type"].get("open"),
             "agqa_shuf": shuffled["ans_type"].get("binary"),
         }
+        if "novel composition" in by_type.get("novel_comp", {}):
+            out["agqa_novel"] = by_type["novel_comp"]["novel composition"]
     if "test_novel_phrasing" in result:
         out["reworded"] = result["test_novel_phrasing"]["metrics"]["accuracy"]
     return out | {"train_s": train.get("train_seconds"), "eval_s": round(eval_seconds, 1)}

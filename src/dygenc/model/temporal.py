@@ -123,9 +123,14 @@ class AnchorTime(nn.Module):
         per_graph = scatter(per_edge, graph_of_edge, dim=0, dim_size=graphs.num_graphs, reduce="max")  # [G, B]
         return per_graph.T.gather(1, graphs.sequence.clamp(min=0))
 
-    def forward(self, graphs: GraphBatch, padding: Tensor) -> Tensor:
+    def locate(self, graphs: GraphBatch, padding: Tensor) -> Tensor:
+        """[B, m] the anchor's share of each frame (a softmax over the question's frames; it means
+        nothing where ``graphs.has_anchor`` is false)."""
         logits = (ANCHOR_GAIN * self.sharpness * self.scores(graphs)).masked_fill(padding, float("-inf"))
-        on = torch.softmax(logits, dim=-1).nan_to_num()  # [B, m]
+        return torch.softmax(logits, dim=-1).nan_to_num()
+
+    def forward(self, graphs: GraphBatch, padding: Tensor) -> Tensor:
+        on = self.locate(graphs, padding)  # [B, m]
         up_to = on.cumsum(dim=-1)
         place = torch.stack([1.0 - up_to, on, up_to - on], dim=-1)  # [B, m, 3]: after, on, before the frame
         place = place * graphs.has_anchor[:, None, None].to(place.dtype)
