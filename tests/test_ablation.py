@@ -197,6 +197,7 @@ def test_grids_hold_the_papers_variants():
             "question-agnostic queries",
             "no frame offsets",
             "no null key",
+            "no anchor time",
             "no question prize",
             "mean pooling",
             "no closed answers",
