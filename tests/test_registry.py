@@ -320,6 +320,9 @@ def test_answer_command_end_to_end_and_its_errors(saved_model, tmp_path, capsys)
     assert json.loads(line)["question"] == "Which machine did the person switch on?"
     assert main([*answer, "--episode", str(file), "--question", "What was held?", "--retrieval"]) == 0
     assert "What was held?" in capsys.readouterr().out
+    assert main([*answer, "--episode", str(file), "--question", "What was held?", "--question", "Who held it?"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("[robot-7] ") == 2 and "What was held?" in printed and "Who held it?" in printed
     assert main([*answer, "--episode", str(file), "--explain"]) == 0
     # an untrained model may say nothing: then it names no node, and the attended frames still print
     named = r"(node '(espresso machine|kettle)' \(cosine [-0-9.]+\) in frames .+|no node)"

@@ -16,7 +16,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="models:/NAME@ALIAS, models:/NAME/VERSION, runs:/... or a folder",
     )
     parser.add_argument("--episode", type=Path, required=True, help="episode JSONL file (one episode per line)")
-    parser.add_argument("--question", help="question to ask about every episode (default: each episode's qa)")
+    parser.add_argument(
+        "--question",
+        action="append",
+        help="question to ask about every episode, repeatable (default: each episode's qa)",
+    )
     parser.add_argument(
         "--retrieval", action=argparse.BooleanOptionalAction, default=None, help="PCST subgraph retrieval"
     )
@@ -37,9 +41,9 @@ def main(args: argparse.Namespace, params: Params) -> None:
 
     model = load_registered(args.model, params)
     for obj, where in iter_episode_lines(args.episode):
-        record = {"episode": obj, **({"question": args.question} if args.question else {})}
+        records = [{"episode": obj, "question": q} for q in args.question] if args.question else [{"episode": obj}]
         try:
-            answers = model.predict([record], retrieval=args.retrieval, explain=args.explain)
+            answers = model.predict(records, retrieval=args.retrieval, explain=args.explain)
         except DataError as err:
             raise DataError(f"{where}: {err}") from None
         for answer in answers:
