@@ -67,17 +67,16 @@ def explanation_line(explanation: dict) -> str:
         else "no node"
     )
     acted = f"; action {action['label']!r} in frame {action['frame_id']}" if action else ""
-    attended = ", ".join(f"{f['frame_id']} ({f['weight']:.2f})" for f in explanation["attended_frames"])
+    attended = _frame_list(explanation["attended_frames"])
     translated = explanation.get("translated") or {}
     pairs = [
         f"{own} as {known!r}" for kind in ("objects", "actions") for own, known in translated.get(kind, {}).items()
     ]
     asked = f"; asked with {', '.join(pairs)}" if pairs else ""
     anchor = explanation.get("anchor")
-    anchored = (
-        f"; {anchor['clause']!r} in frames "
-        + ", ".join(f"{f['frame_id']} ({f['weight']:.2f})" for f in anchor["frames"])
-        if anchor
-        else ""
-    )
+    anchored = f"; {anchor['clause']!r} in frames {_frame_list(anchor['frames'])}" if anchor else ""
     return f"{named}{acted}; attended frames: {attended or 'none'}{anchored}{asked}"
+
+
+def _frame_list(frames: list[dict]) -> str:
+    return ", ".join(f"{f['frame_id']} ({f['weight']:.2f})" for f in frames)

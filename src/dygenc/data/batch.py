@@ -43,7 +43,7 @@ class GraphBatch:
     num_graphs: int  # G
     # with the anchor time (dygenc.data.clauses): each question's head and anchor clause embeddings
     head_emb: Tensor | None = None  # [B, D] the question itself where it has no anchor
-    anchor_emb: Tensor | None = None  # [B, D] zero where it has none
+    anchor_emb: Tensor | None = None  # [B, D] the head's again where it has none (has_anchor says which)
     has_anchor: Tensor | None = None  # [B] bool
 
     def to(self, device) -> GraphBatch:
@@ -156,12 +156,10 @@ def graph_batch(samples: Sequence[QuestionSample], table: LabelTable, anchors: b
     clauses = {}
     if anchors:
         heads, anchor_texts = zip(*(split_anchor(s.question.question) for s in samples))
-        has_anchor = torch.tensor([bool(a) for a in anchor_texts])
-        anchor_emb = _vectors(table, [a or h for h, a in zip(heads, anchor_texts)], samples)
         clauses = {
             "head_emb": _vectors(table, list(heads), samples),
-            "anchor_emb": anchor_emb * has_anchor.unsqueeze(-1).to(anchor_emb.dtype),
-            "has_anchor": has_anchor,
+            "anchor_emb": _vectors(table, [a or h for h, a in zip(heads, anchor_texts)], samples),
+            "has_anchor": torch.tensor([bool(a) for a in anchor_texts]),
         }
     return GraphBatch(
         x=torch.cat([_vectors(table, node_labels, samples), pe], dim=1),

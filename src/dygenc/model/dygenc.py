@@ -102,10 +102,11 @@ class GraphPath(nn.Module):
         head clause: the anchor's own objects are the anchor time's to find."""
         m = graphs.sequence.shape[1]
         h = self.encoder.node_states(graphs.x, graphs.edge_index, graphs.edge_attr)  # [N, d]
-        question = question_emb[graphs.slot_index // m]
+        question_of_row = graphs.slot_index // m
+        question = question_emb[question_of_row]
         prize = None
         if self.encoder.pool.prize_gate is not None:
-            named = question if graphs.head_emb is None else graphs.head_emb[graphs.slot_index // m]
+            named = question if graphs.head_emb is None else graphs.head_emb[question_of_row]
             labels = graphs.x[graphs.slot_nodes, : question.shape[-1]]
             prize = nn.functional.cosine_similarity(labels.float(), named.float(), dim=-1)
         return h[graphs.slot_nodes], question, graphs.slot_index, prize
