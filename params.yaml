@@ -8,7 +8,7 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
   train_questions: 8000
   val_questions: 400            # early stopping, the best checkpoint, the champion gate, every tuning choice
   test_questions: 400           # the reported figures: never used to choose anything
-  novel_questions: 200          # each open-vocabulary split (test_ / val_novel_objects, test_ / val_novel_verbs; 0: none)
+  novel_questions: 200          # each open-vocabulary split (test_ / val_novel_objects, test_ / val_novel_verbs, test_novel_rooms; 0: none)
   questions_per_type: 2         # at most this many questions of each type per episode
   agqa_train_questions: 4000    # AGQA-format questions over the same world, in data/agqa (0: none)
   agqa_test_questions: 400
@@ -26,6 +26,7 @@ prepare:
     test_novel_verbs: test_novel_verbs
     val_novel_objects: val_novel_objects
     val_novel_verbs: val_novel_verbs
+    test_novel_rooms: test_novel_rooms
   # further datasets in folders under --raw, prepared into the same splits
   also:
     agqa:
@@ -125,6 +126,7 @@ grounding:                      # answering: the answer mapped onto its episode'
   min_similarity: 0.3           # text cosine a label needs to replace an answer's object
   pointer_weight: 3.0           # the graph path's node attention beside text similarity in choosing that label (0: text alone)
   actions: true                 # an answer's verb that no action of the episode has takes the action on its node's edge (false: the object alone)
+  absent_labels: true           # an answer naming a training label that neither its episode nor its question has takes an episode label however unlike (false: only above min_similarity)
 
 translation:                    # answering: labels no training episode has renamed to training labels, and back in the answer
   objects: true                 # unseen node labels (false: the paper)
@@ -132,7 +134,7 @@ translation:                    # answering: labels no training episode has rena
   context_weight: 1.0           # a pair's score: text cosine + w x the share of the label's edge context the training label shares (0: cosine alone)
 
 evaluate:
-  splits: [test, test_agqa, test_novel_phrasing, test_novel_objects, test_novel_verbs, val, val_novel_objects, val_novel_verbs]   # the first is reported; the val splits chose settings
+  splits: [test, test_agqa, test_novel_phrasing, test_novel_rooms, test_novel_objects, test_novel_verbs, val, val_novel_objects, val_novel_verbs]   # the first is reported; the val splits chose settings
   limit_questions: null         # the first N questions of each split only (costly variants)
   batch_size: 32
   max_new_tokens: 20

@@ -11,13 +11,16 @@ without the shuffled counterfactual. (The in-vocabulary splits have nothing to t
 - ``objects`` / ``actions`` ``+ pointer + action``: one translation, with grounding;
 - ``translation + pointer + action``: both, with grounding (the demo's params.yaml);
 - ``translation by cosine + pointer + action``: both, the training label chosen by the text
-  encoder's cosine alone (``translation.context_weight`` 0).
+  encoder's cosine alone (``translation.context_weight`` 0);
+- ``... absent labels by similarity``: the demo's settings but ``grounding.absent_labels`` off (an
+  answer naming a training label its episode lacks is grounded only above ``min_similarity``).
 
 Also times the translation itself (the demo's settings, every question of a split one by one, after
 the rows have warmed the embedding cache): what it adds to answering a question. Prints a table and
 writes it as JSON to ``--out``. Run from the repository root after ``make demo``:
 
     .venv/bin/python benchmarks/translation.py [--model artifacts/model] [--out benchmarks/results/translation.json]
+    .venv/bin/python benchmarks/translation.py --splits test_novel_rooms --rows 'as generated' ...   # a part
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from dygenc.io import write_json
 from dygenc.params import load_params
 from dygenc.translation import Translator
 
-SPLITS = ("test_novel_objects", "test_novel_verbs", "val_novel_objects", "val_novel_verbs")
+SPLITS = ("test_novel_rooms", "test_novel_objects", "test_novel_verbs", "val_novel_objects", "val_novel_verbs")
 BOTH = {"objects": True, "actions": True}
 ROWS = {
     "as generated": ({"enabled": False}, {"objects": False, "actions": False}),
@@ -45,6 +48,7 @@ ROWS = {
     "actions + pointer + action": ({}, {"objects": False, "actions": True}),
     "translation + pointer + action": ({}, BOTH),
     "translation by cosine + pointer + action": ({}, {**BOTH, "context_weight": 0.0}),
+    "translation + pointer + action, absent labels by similarity": ({"absent_labels": False}, BOTH),
 }
 
 
@@ -55,14 +59,18 @@ def main() -> None:
     parser.add_argument("--shards", default="artifacts/shards")
     parser.add_argument("--embeddings", default="artifacts/embeddings")
     parser.add_argument("--out", default="benchmarks/results/translation.json")
+    parser.add_argument("--splits", nargs="+", choices=SPLITS, default=list(SPLITS))
+    parser.add_argument("--rows", nargs="+", choices=list(ROWS), default=list(ROWS))
     args = parser.parse_args()
+    splits = args.splits
     params = load_params(args.params)
     settings = AnswerSettings.from_params(params)
     answerer = Answerer(args.model, settings)
     table = LabelTable.load(args.embeddings)
-    samples = {s: list(QuestionStream(f"{args.shards}/{s}")) for s in SPLITS}
+    samples = {s: list(QuestionStream(f"{args.shards}/{s}")) for s in splits}
     result: dict[str, dict] = {}
-    for name, (grounding, translation) in ROWS.items():
+    for name in args.rows:
+        grounding, translation = ROWS[name]
         answerer.configure(
             replace(
                 settings,
@@ -79,10 +87,10 @@ def main() -> None:
                 "multiple_choice_accuracy": means["multiple_choice_accuracy"],
                 "translated": sum(r["translated"] for r in records) / len(records),
             }
-        print(f"{name:<42}" + "".join(f"{result[name][s]['accuracy']:>20.3f}" for s in SPLITS), flush=True)
-    print(f"{'(multiple choice)':<42}" + "".join(f"{s:>20}" for s in SPLITS))
+        print(f"{name:<60}" + "".join(f"{result[name][s]['accuracy']:>20.3f}" for s in splits), flush=True)
+    print(f"{'(multiple choice)':<60}" + "".join(f"{s:>20}" for s in splits))
     for name, by_split in result.items():
-        print(f"{name:<42}" + "".join(f"{by_split[s]['multiple_choice_accuracy']:>20.3f}" for s in SPLITS))
+        print(f"{name:<60}" + "".join(f"{by_split[s]['multiple_choice_accuracy']:>20.3f}" for s in splits))
     translator = Translator.for_model(answerer.embedder, params.translation, answerer.config)
     milliseconds = {}
     for split, questions in samples.items():
@@ -93,7 +101,7 @@ def main() -> None:
     print("translation, ms a question: " + ", ".join(f"{s} {ms:.2f}" for s, ms in milliseconds.items()))
     write_json(
         args.out,
-        {"model": args.model, "splits": list(SPLITS), "rows": result, "translation_ms_per_question": milliseconds},
+        {"model": args.model, "splits": splits, "rows": result, "translation_ms_per_question": milliseconds},
     )
     print(f"written to {args.out}")
 

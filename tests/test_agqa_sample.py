@@ -184,6 +184,7 @@ def test_cli_keeps_each_formats_held_out_split(tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "b").glob("STAR_*.json")) == [
         "STAR_test.json",
         "STAR_test_novel_objects.json",
+        "STAR_test_novel_rooms.json",
         "STAR_test_novel_verbs.json",
         "STAR_train.json",
         "STAR_val.json",

@@ -70,12 +70,13 @@ def pipeline(tmp_path_factory):
 
 def test_prepare_writes_split_shards_and_stats(pipeline):
     stats = json.loads((pipeline / "prepare.json").read_text())
-    assert set(stats) == {"train", "val", "test", "test_agqa", "test_novel_phrasing", *NOVEL}
+    assert set(stats) == {"train", "val", "test", "test_agqa", "test_novel_phrasing", "test_novel_rooms", *NOVEL}
     # train and val mix the STAR-format sample with the AGQA-format one in data/agqa; test is STAR's alone
     assert (stats["train"]["source"], stats["val"]["source"]) == ("train + agqa/train", "val + agqa/train")
     assert stats["train"]["questions"] + stats["val"]["questions"] == 40 + 20 + 32  # STAR's train and val, AGQA's train
     assert stats["test"]["questions"] == 20 and stats["test_agqa"]["questions"] == 16
     assert stats["test_novel_objects"]["questions"] == stats["test_novel_verbs"]["questions"] == 8
+    assert stats["test_novel_rooms"]["questions"] == 8
     assert stats["test_novel_objects"]["max_graphs_cap"] is None  # test splits are never capped
     assert stats["train"]["duplicate_frames"] > 0 and stats["train"]["max_graphs_cap"] == 60
     assert stats["val"]["max_graphs_cap"] == 60 and stats["test"]["max_graphs_cap"] is None
@@ -104,7 +105,7 @@ def assert_disjoint(members):
 
 def test_the_splits_share_no_video_and_no_question(pipeline):
     members = split_members(pipeline / "shards")
-    assert set(members) == {"train", "val", "test", "test_agqa", "test_novel_phrasing", *NOVEL}
+    assert set(members) == {"train", "val", "test", "test_agqa", "test_novel_phrasing", "test_novel_rooms", *NOVEL}
     # test_novel_phrasing asks test_agqa's questions about the same videos in held-out wordings
     reworded = members.pop("test_novel_phrasing")
     assert reworded[0] == members["test_agqa"][0] and len(reworded[1]) == len(members["test_agqa"][1])

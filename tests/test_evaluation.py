@@ -175,7 +175,14 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     )
     saved = json.loads((tmp_path / "metrics" / "eval.json").read_text())
     assert saved == json.loads(json.dumps(result))
-    splits = ["test", "test_novel_objects", "test_novel_verbs", "val", "val_novel_objects", "val_novel_verbs"]
+    novel_splits = [
+        "test_novel_rooms",
+        "test_novel_objects",
+        "test_novel_verbs",
+        "val_novel_objects",
+        "val_novel_verbs",
+    ]
+    splits = ["test", *novel_splits[:3], "val", *novel_splits[3:]]
     assert saved["split"] == "test" and saved["splits"] == splits
     test, val = saved["test"], saved["val"]
     for key in ("metrics", "by_type", "shuffled_graphs", "n_questions", "llm_input_tokens", "text", "retrieval"):
@@ -183,7 +190,7 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert {"bleu", "meteor", "bertscore"} <= set(test["text"])
     assert "retrieval" not in val and "text" not in val  # on the reported split only
     four = {"accuracy", "exact_match", "multiple_choice_accuracy", "hedged"}
-    novel = [saved[s] for s in ("test_novel_objects", "test_novel_verbs", "val_novel_objects", "val_novel_verbs")]
+    novel = [saved[s] for s in novel_splits]
     for block in (test, val, *novel):
         assert four <= set(block["metrics"]) and four <= set(block["shuffled_graphs"]["metrics"])
         assert set(block["by_type"]) == four and set(block["shuffled_graphs"]["by_type"]) == four
@@ -194,12 +201,12 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert test["llm_input_tokens"]["graph"] == 2 + 2  # k soft tokens + <graph> and </graph>
     assert test["llm_input_tokens"]["full_text"] > 50
     assert 0 <= test["retrieval"]["nodes_kept"] <= 1
-    assert [b["n_questions"] for b in novel] == [16, 16, 16, 16]
+    assert [b["n_questions"] for b in novel] == [16] * 5
     for block in (test, val, *novel):
         assert block["grounding"]["enabled"] is True  # params.yaml grounds the answers it reports
         assert block["grounding"]["accuracy_grounded"] == block["metrics"]["accuracy"]
     lines = [json.loads(line) for line in (tmp_path / "eval" / "predictions.jsonl").read_text().splitlines()]
-    assert len(lines) == 112 and {"prediction", "answer", "correct", "exact", "hedged", "type"} <= set(lines[0])
+    assert len(lines) == 128 and {"prediction", "answer", "correct", "exact", "hedged", "type"} <= set(lines[0])
     assert {r["split"] for r in lines} == set(splits)
     assert all(r["mc_choice"] in r["choices"] for r in lines)
     assert all(r["prediction"] == r["generated"] for r in lines)  # grounding is off: reported, not applied
@@ -212,6 +219,7 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert summary["accuracy"] == test["metrics"]["accuracy"]
     assert summary["mc_acc"] == test["metrics"]["multiple_choice_accuracy"]
     assert {"shuffled", "eval_s", "train_s"} <= set(summary)
+    assert summary["novel_rooms"] == saved["test_novel_rooms"]["metrics"]["accuracy"]
     assert summary["novel_obj"] == saved["test_novel_objects"]["metrics"]["accuracy"]
     assert summary["novel_verb"] == saved["test_novel_verbs"]["metrics"]["accuracy"]
 

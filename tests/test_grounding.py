@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 
 from dygenc.data.embeddings import Embedder
@@ -34,7 +36,9 @@ RELATIONS = ["near", "holding"]
 
 def test_an_answer_outside_the_episode_is_mapped_to_its_nearest_label(embedder):
     grounder = Grounder(
-        embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True), RELATIONS
+        embedder,
+        GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True, absent_labels=True),
+        RELATIONS,
     )
     labels = ["washcloth", "screwdriver", "whiteboard"]
     answers = ["Took the towel.", "took towel", "The washcloth.", "rinsed washcloth", "The galaxy."]
@@ -47,10 +51,33 @@ def test_an_answer_outside_the_episode_is_mapped_to_its_nearest_label(embedder):
     assert verb_phrase.exact and grounder.ground_object(answers[3], verb_phrase) == "rinsed washcloth"
     # below the threshold the answer stays as generated
     strict = Grounder(
-        embedder, GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=0.0, actions=True), RELATIONS
+        embedder,
+        GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=0.0, actions=True, absent_labels=True),
+        RELATIONS,
     )
     assert strict.ground_object(answers[4], far) == "The galaxy."
     assert grounder.match(["The box."], [[]]) == [None]
+
+
+def test_a_training_label_the_episode_lacks_is_always_grounded(embedder):
+    """*The light.* is far from every label of a garden episode: below min_similarity it stays as
+    generated, unless the model was trained on *light* (a word of its own world, so not an answer
+    about this one) and the question does not name it; with absent_labels off it stays again."""
+    labels = ["watering can", "flower bed", "rake"]
+    params = GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=0.0, actions=True, absent_labels=True)
+    untrained = Grounder(embedder, params, RELATIONS)
+    trained = Grounder(embedder, params, RELATIONS, training_labels=["light", "cup"])
+    off = Grounder(embedder, dataclasses.replace(params, absent_labels=False), RELATIONS, training_labels=["light"])
+    answer, question = "Turned on the light.", "What did they do first?"
+    (unknown,) = untrained.match([answer], [labels], questions=[question])
+    assert not unknown.absent and untrained.ground_object(answer, unknown) == answer
+    (absent,) = trained.match([answer], [labels], questions=[question])
+    assert absent.absent and absent.closest < 0.99
+    assert trained.ground_object(answer, absent) == f"Turned on the {absent.label}."
+    assert off.ground_object(answer, off.match([answer], [labels], questions=[question])[0]) == answer
+    # a label the question asks about keeps its place in the answer
+    (asked,) = trained.match([answer], [labels], questions=["Did they turn on the light or the rake?"])
+    assert not asked.absent and trained.ground_object(answer, asked) == answer
 
 
 def test_a_located_match_names_the_frames_and_node_ids(embedder):
@@ -59,7 +86,7 @@ def test_a_located_match_names_the_frames_and_node_ids(embedder):
         Frame("000020", 1.0, Graph(("person", "stove", "kettle"), ((2, 1, "on"),))),
         Frame("000030", 2.0, Graph(("person", "stove"), ())),
     ]
-    (match,) = Grounder(embedder, GroundingParams(True, 0.3, 0.0, True), RELATIONS).match(
+    (match,) = Grounder(embedder, GroundingParams(True, 0.3, 0.0, True, True), RELATIONS).match(
         ["The teapot."], [episode_labels(frames)]
     )
     located = match.located(frames)
@@ -73,10 +100,14 @@ def test_the_graph_paths_pointer_chooses_the_label_its_attention_found(embedder)
     labels = ["washcloth", "screwdriver", "whiteboard"]
     attention = [LabelAttention({"washcloth": {0: 0.1}, "screwdriver": {0: 0.4, 1: 0.2}, "whiteboard": {1: 0.05}})]
     text_only = Grounder(
-        embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True), RELATIONS
+        embedder,
+        GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True, absent_labels=True),
+        RELATIONS,
     )
     pointer = Grounder(
-        embedder, GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=10.0, actions=True), RELATIONS
+        embedder,
+        GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=10.0, actions=True, absent_labels=True),
+        RELATIONS,
     )
     (plain,) = text_only.match(["took towel"], [labels], attention)
     (pointed,) = pointer.match(["took towel"], [labels], attention)
@@ -85,7 +116,9 @@ def test_the_graph_paths_pointer_chooses_the_label_its_attention_found(embedder)
     # the text cosine of the label it chose, and the nearest label's, which min_similarity gates
     assert pointed.similarity < plain.similarity and pointed.closest == pytest.approx(plain.similarity)
     strict = Grounder(
-        embedder, GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=10.0, actions=True), RELATIONS
+        embedder,
+        GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=10.0, actions=True, absent_labels=True),
+        RELATIONS,
     )
     (far,) = strict.match(["The galaxy."], [labels], attention)
     assert far.label == "screwdriver" and strict.ground_object("The galaxy.", far) == "The galaxy."  # names no object
@@ -129,7 +162,7 @@ def test_an_answers_verb_that_no_action_of_the_episode_has_takes_the_action_on_i
     the verb becomes the action on the edge to the node the answer names, inflected alike, from the
     frame the pointer weighs most for that node (the latest without it); a verb the episode has, an
     answer without a verb and a node without actions stay as they are."""
-    grounder = Grounder(embedder, GroundingParams(True, 0.3, 1.0, True), relations=RELATIONS)
+    grounder = Grounder(embedder, GroundingParams(True, 0.3, 1.0, True, True), relations=RELATIONS)
     answers = ["Held the pillow.", "tidied up pillow", "Turned on the lamp.", "Cut the pillow.", "The pillow."]
     labels = [episode_labels(ACTION_FRAMES)] * len(answers)
     matches = grounder.match(answers, labels)
@@ -149,7 +182,7 @@ def test_an_answers_verb_that_no_action_of_the_episode_has_takes_the_action_on_i
     assert grounded[2].action.located(ACTION_FRAMES) == {"label": "switch on", "frame_id": "30"}
     assert grounded[3].action is None and grounded[4].action is None
     # off, answers keep their verbs
-    off = Grounder(embedder, GroundingParams(True, 0.3, 1.0, False), relations=RELATIONS)
+    off = Grounder(embedder, GroundingParams(True, 0.3, 1.0, False, True), relations=RELATIONS)
     kept = off.ground(answers[0], matches[0], ACTION_FRAMES)
     assert (kept.grounded, kept.action) == ("Held the pillow.", None)
     # a node with no action edge (the lamp is only near in frame 10) keeps the verb
@@ -162,11 +195,11 @@ def test_an_answers_verb_that_no_action_of_the_episode_has_takes_the_action_on_i
 def test_an_answer_training_gave_without_a_label_is_never_grounded(embedder):
     """*before* is 0.33 from *book* by cosine, past the gate: a model whose training answered
     *before* without naming a label keeps it, and still grounds an answer naming an object."""
-    params = GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True)
+    params = GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True, absent_labels=True)
     labels = [["book", "food"]] * 2
     plain = Grounder(embedder, params, RELATIONS)
     known = Grounder.for_model(
-        embedder, params, {"relation_labels": RELATIONS, "label_free_answers": ["before", "yes"]}
+        embedder, params, {"relation_labels": RELATIONS, "label_free_answers": ["before", "yes"], "object_contexts": {}}
     )
     assert all(m is not None for m in plain.match(["Before.", "The novel."], labels))
     before, novel = known.match(["Before.", "The novel."], labels)

@@ -259,7 +259,9 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
     model_dir, params = saved_model
     settings = replace(
         AnswerSettings.from_params(params),
-        grounding=GroundingParams(enabled=True, min_similarity=-1.0, pointer_weight=0.0, actions=True),
+        grounding=GroundingParams(
+            enabled=True, min_similarity=-1.0, pointer_weight=0.0, actions=True, absent_labels=True
+        ),
         translation=TranslationParams(objects=False, actions=False, context_weight=0.0),
     )
     answerer = Answerer(model_dir, settings)

@@ -190,7 +190,9 @@ class Answerer:
         generated = self.prompts.decode(ids)
         lengths = [next((i for i, t in enumerate(r) if t in self.prompts.stop_ids), len(r)) for r in ids.tolist()]
         pointer = shares if grounding_points else None
-        matches = self.grounder.match(generated, [episode_labels(s.frames) for s in samples], pointer)
+        matches = self.grounder.match(
+            generated, [episode_labels(s.frames) for s in samples], pointer, [s.question.question for s in samples]
+        )
         out = []
         for i, (sample, translation, text, match) in enumerate(zip(samples, translations, generated, matches)):
             told = translation.grounded(self.grounder, text, match, sample.frames, pointer[i] if pointer else None)

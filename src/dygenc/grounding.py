@@ -20,6 +20,13 @@ an edge label in a verb's base form that the model never saw as a relation (its 
 labels no training answer names as its action: ``relation_labels`` of the model's config). Where the
 node has several actions, the one in the frame the pointer weighs most for that node is taken (the
 latest without the pointer).
+
+With ``grounding.absent_labels`` an answer that names a training label (an object the model was
+trained on) that neither its episode nor its question has is grounded however far its words are
+from every label of the episode: the model wrote a word of its training world (*the light*) for
+something in this one, and the episode's label the match chooses replaces it whatever the
+similarity. An answer about something the question names (*Did they take the cup or the box?*)
+keeps it.
 """
 
 from __future__ import annotations
@@ -76,6 +83,7 @@ class Match:
     exact: bool
     before: str = ""
     closest: float = 1.0
+    absent: bool = False  # the answer names a training label that its episode and question lack
 
     def located(self, frames: Sequence[Frame]) -> dict:
         """The label with the frames it appears in and its node id in each (what a robot acts on)."""
@@ -163,28 +171,34 @@ class Grounder:
         params: GroundingParams,
         relations: Iterable[str],
         label_free_answers: Iterable[str] = (),
+        training_labels: Iterable[str] = (),
     ) -> None:
         """``relations``: the model's training relations (``relation_labels`` of its config), never
         taken for an action; ``label_free_answers``: the training answers that name no label
-        (normalized), which are never grounded."""
+        (normalized), which are never grounded; ``training_labels``: the node labels of its
+        training episodes (``grounding.absent_labels``)."""
         self.embedder = embedder
         self.params = params
         self.relations = frozenset(relations)
         self.label_free = frozenset(label_free_answers)
+        self.training_labels = tuple(training_labels)
 
     @classmethod
     def for_model(cls, embedder: Embedder, params: GroundingParams, config: dict) -> Grounder:
         """The grounder of a saved model, with what its config records of its training answers."""
-        return cls(embedder, params, config["relation_labels"], config["label_free_answers"])
+        return cls(embedder, params, config["relation_labels"], config["label_free_answers"], config["object_contexts"])
 
     def match(
         self,
         answers: Sequence[str],
         labels: Sequence[Sequence[str]],
         attention: Sequence[LabelAttention] | None = None,
+        questions: Sequence[str] | None = None,
     ) -> list[Match | None]:
         """Per answer the label of its episode (``labels[i]``) it names; None without labels, and
-        for an answer the training answers gave without naming a label (*yes*).
+        for an answer the training answers gave without naming a label (*yes*). A match is
+        ``absent`` where the answer names a training label that the episode lacks and the question
+        (``questions[i]``, where given) does not name.
         ``attention`` (per answer, the share of the question's node attention each label takes:
         :func:`attention_shares`) adds the graph path's pointer at ``grounding.pointer_weight``;
         without it, or at weight 0, text similarity alone decides."""
@@ -208,13 +222,18 @@ class Grounder:
             score = sims + weight * np.array([attention[i].share(c) for c in candidates]) if weight else sims
             best_run, best_label = np.unravel_index(int(np.argmax(score)), score.shape)
             chosen = float(sims[best_run, best_label])
-            out.append(Match(candidates[best_label], chosen, False, runs[best_run][0], float(sims.max())))
+            trained = named_label(answer, self.training_labels)
+            absent = trained is not None and (questions is None or named_label(questions[i], [trained]) is None)
+            out.append(Match(candidates[best_label], chosen, False, runs[best_run][0], float(sims.max()), absent))
         return out
 
     def ground_object(self, answer: str, match: Match | None) -> str:
-        """The answer with its object replaced by the matched label where the match is close enough
-        (whether grounding is on is the caller's choice); else the answer as generated."""
-        if match is None or match.exact or match.closest < self.params.min_similarity:
+        """The answer with its object replaced by the matched label where the match is close enough,
+        or names a training label absent from the episode (``grounding.absent_labels``; whether
+        grounding is on is the caller's choice); else the answer as generated."""
+        if match is None or match.exact:
+            return answer
+        if match.closest < self.params.min_similarity and not (self.params.absent_labels and match.absent):
             return answer
         end = "." if answer.rstrip().endswith(".") else ""
         return f"{match.before} {match.label}".strip() + end

@@ -142,6 +142,7 @@ class GroundingParams:
     min_similarity: float
     pointer_weight: float
     actions: bool
+    absent_labels: bool
 
 
 @dataclass

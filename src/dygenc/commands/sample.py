@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--format",
         choices=("star", "agqa"),
         default="star",
-        help="star: STAR_{train,val,test,test_novel_objects,test_novel_verbs,val_novel_objects,val_novel_verbs}.json (the embedded sample); agqa: AGQA 2.0's layout (train, test), any size",
+        help="star: STAR_{train,val,test,test_novel_objects,test_novel_verbs,val_novel_objects,val_novel_verbs,test_novel_rooms}.json (the embedded sample); agqa: AGQA 2.0's layout (train, test), any size",
     )
     parser.add_argument("--train-questions", type=int, help="default: sample.train_questions")
     parser.add_argument("--val-questions", type=int, help="STAR format only (default: sample.val_questions)")
@@ -24,14 +24,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def split_sizes(cfg: SampleParams, fmt: str) -> dict[str, int]:
-    """Questions per split: STAR's format has train / val / test; AGQA's train / test (its val is
-    carved out of train by ``prepare``)."""
+    """Questions per split: STAR's format has train / val / test and the open-vocabulary splits (the
+    relabelled ones and the new rooms); AGQA's train / test (its val is carved out of train by
+    ``prepare``)."""
     if fmt == "agqa":
         return {"train": cfg.train_questions, "test": cfg.test_questions}
+    from dygenc.sample import rooms
     from dygenc.sample.star import NOVEL_SPLITS
 
     sizes = {"train": cfg.train_questions, "val": cfg.val_questions, "test": cfg.test_questions}
-    return sizes | {split: cfg.novel_questions for split in NOVEL_SPLITS if cfg.novel_questions}
+    novel = [*NOVEL_SPLITS, rooms.SPLIT]
+    return sizes | {split: cfg.novel_questions for split in novel if cfg.novel_questions}
 
 
 def main(args: argparse.Namespace, params: Params) -> None:
@@ -51,11 +54,13 @@ def main(args: argparse.Namespace, params: Params) -> None:
 
         written = write_agqa_sample(args.dir, cfg.seed, sizes)
     else:
+        from dygenc.sample import rooms
         from dygenc.sample.agqa import write_agqa_sample
         from dygenc.sample.star import write_sample
 
         taken: set[str] = set()  # video ids: none in both datasets
-        written = write_sample(args.dir, cfg.seed, sizes, cfg.questions_per_type, taken)
+        worlds = {rooms.SPLIT: rooms.NOVEL_ROOMS}
+        written = write_sample(args.dir, cfg.seed, sizes, cfg.questions_per_type, taken, worlds)
         agqa = {"train": cfg.agqa_train_questions, "test": cfg.agqa_test_questions}
         if any(agqa.values()):
             mixed = write_agqa_sample(

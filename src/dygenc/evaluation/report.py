@@ -16,7 +16,7 @@ def type_table(by_type: dict) -> dict[str, float]:
 def headline(result: dict, train: dict, eval_seconds: float) -> dict:
     """The figures a terminal shows at a glance (short names: `dvc metrics show` prints one column
     each): on the reported split (test) accuracy, multiple-choice accuracy and accuracy with another
-    episode's graphs; the open-vocabulary test splits' accuracy; on the AGQA-format test split
+    episode's graphs; the open-vocabulary test splits' accuracy (new rooms, relabelled objects and verbs); on the AGQA-format test split
     accuracy overall, binary, open, binary with another episode's graphs and on AGQA's novel
     compositions (where it has them), and its questions in held-out wordings; training and
     evaluation time. Per type figures and the compression stay in ``metrics/eval.json``."""
@@ -26,7 +26,11 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
         "mc_acc": split["metrics"].get("multiple_choice_accuracy"),
         "shuffled": split["shuffled_graphs"]["metrics"]["accuracy"],
     }
-    for short, name in (("novel_obj", "test_novel_objects"), ("novel_verb", "test_novel_verbs")):
+    for short, name in (
+        ("novel_rooms", "test_novel_rooms"),
+        ("novel_obj", "test_novel_objects"),
+        ("novel_verb", "test_novel_verbs"),
+    ):
         if name in result:
             out[short] = result[name]["metrics"]["accuracy"]
     if "test_agqa" in result:

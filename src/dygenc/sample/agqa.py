@@ -405,7 +405,7 @@ TEMPLATES = (
     Template("obj_act_choose", ("obj-act",), "object", "choose", False, 3, 0.04),
     Template("obj_act_time", ("obj-act", "sequencing"), "object", "query", False, 4, 0.06),
     Template("act_what_time", ("action-recognition", "sequencing"), "action", "query", False, 4, 0.08),
-    Template("act_first_last", ("action-recognition", "superlative"), "action", "query", False, 3, 0.02),
+    Template("act_first_last", ("action-recognition", "superlative"), "action", "query", False, 3, 0.06),
     Template("act_longer_choose", ("duration-comparison",), "action", "compare", False, 5, 0.04),
     Template("act_longer_verify", ("duration-comparison",), "action", "compare", True, 5, 0.04),
     Template("rel_what_time", ("rel-act", "sequencing"), "relation", "query", False, 4, 0.05),
@@ -766,7 +766,7 @@ class VideoQuestions:
         for span in self.unique:
             obj = span.action.obj
             for verb in OBJECT_VERBS[obj]:
-                if Action(verb, obj) not in performed:
+                if Action(verb, obj, VERB_FORMS[verb]) not in performed:
                     answer = f"{VERB_FORMS[span.action.verb][1]} the {NAME[obj]}"
                     yield answer, (obj, span.action.verb, verb, span)
                     yield answer, (obj, verb, span.action.verb, span)

@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import random
 from collections import Counter, defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,17 +34,16 @@ from dygenc.data.graphs import normalize_answer, rename_text
 from dygenc.io import atomic_dir
 from dygenc.sample.world import (
     ACTIONS,
-    CONTACT,
-    OBJECT_VERBS,
+    HOUSEHOLD,
     OBJECTS,
     RELATIONSHIPS,
     SUPPORT,
     VERB_FORMS,
-    VERB_OBJECTS,
     VERBS,
     Action,
     FrameState,
     Scene,
+    World,
     make_scene,
     new_video_id,
     simulate,
@@ -176,7 +175,9 @@ NOVEL_SPLITS = {
 }
 
 
-ASKABLE_VERBS = tuple(v for v in VERBS if len(VERB_OBJECTS[v]) >= MIN_CANDIDATES)
+def askable_verbs(world: World) -> tuple[str, ...]:
+    """The verbs enough objects support for a question that asks for the object."""
+    return tuple(v for v in world.verbs if len(world.verb_objects[v]) >= MIN_CANDIDATES)
 
 
 @dataclass(frozen=True)
@@ -281,6 +282,7 @@ class StarWriter:
         support: dict[str, str],
         rng: random.Random,
         rename: Renaming = NO_RENAMING,
+        world: World = HOUSEHOLD,
     ) -> dict:
         def oid(obj: str) -> str:
             return self._id(self.object_id, "o", rename.object(obj))
@@ -300,7 +302,7 @@ class StarWriter:
             labels.append(self.relation_id[state.spatial[obj]])
         if state.action is not None:
             pairs.append([person, oid(state.action.obj)])
-            labels.append(self.relation_id[CONTACT[state.action.verb]])
+            labels.append(self._id(self.relation_id, "r", world.contact[state.action.verb]))
         for item, (relation, base) in support.items():
             if item in visible and base in visible:
                 pairs.append([oid(item), oid(base)])
@@ -346,8 +348,10 @@ def _phrase(action: Action, form: int) -> str:
     return text[0].upper() + text[1:] + "."
 
 
-def make_questions(scene: Scene, states: list[FrameState], rng: random.Random):
+def make_questions(scene: Scene, states: list[FrameState], rng: random.Random, world: World = HOUSEHOLD):
     """Every answerable question of the episode, by type: (template, question, answer, choices)."""
+    verb_forms, verb_objects, object_verbs = world.verb_forms, world.verb_objects, world.object_verbs
+    askable = askable_verbs(world)
     performed = scene.plan[:-1] if scene.routine else scene.plan
     objects = scene.objects
     out: dict[str, list[tuple[str, str, str, list[str]]]] = defaultdict(list)
@@ -358,10 +362,10 @@ def make_questions(scene: Scene, states: list[FrameState], rng: random.Random):
             out[qtype].append((template, question, render(answer), [render(o) for o in options]))
 
     def objects_for(verb: str) -> list[str]:
-        return [o for o in objects if o in VERB_OBJECTS[verb]]
+        return [o for o in objects if o in verb_objects[verb]]
 
     def verb_phrase(obj: str, form: int):
-        return lambda verb: _phrase(Action(verb, obj), form)
+        return lambda verb: _phrase(world.action(verb, obj), form)
 
     by_verb: dict[str, set[str]] = defaultdict(set)
     by_object: dict[str, set[str]] = defaultdict(set)
@@ -370,25 +374,25 @@ def make_questions(scene: Scene, states: list[FrameState], rng: random.Random):
         by_object[a.obj].add(a.verb)
     # Interaction: the only object a verb was applied to, the only verb an object received
     for verb, objs in by_verb.items():
-        if verb in ASKABLE_VERBS and len(objs) == 1:
+        if verb in askable and len(objs) == 1:
             ask(
                 "Interaction",
                 "T1",
-                f"Which object was {VERB_FORMS[verb][2]} by the person?",
+                f"Which object was {verb_forms[verb][2]} by the person?",
                 next(iter(objs)),
                 objects_for(verb),
-                VERB_OBJECTS[verb],
+                verb_objects[verb],
                 _object,
             )
     for obj, verbs in by_object.items():
-        if len(OBJECT_VERBS[obj]) >= MIN_CANDIDATES and len(verbs) == 1:
+        if len(object_verbs[obj]) >= MIN_CANDIDATES and len(verbs) == 1:
             ask(
                 "Interaction",
                 "T2",
                 f"What did the person do with the {obj}?",
                 next(iter(verbs)),
                 [],
-                tuple(OBJECT_VERBS[obj]),
+                tuple(object_verbs[obj]),
                 verb_phrase(obj, 1),
             )
     # Sequence: the neighbours of an action that occurs once
@@ -400,14 +404,14 @@ def make_questions(scene: Scene, states: list[FrameState], rng: random.Random):
             if not 0 <= j < len(performed):
                 continue
             b = performed[j]
-            if b.verb in ASKABLE_VERBS:
+            if b.verb in askable:
                 ask(
                     "Sequence",
                     templates[0],
                     f"Which object did the person {b.forms[0]} {word} they {a.phrase(1)}?",
                     b.obj,
                     objects_for(b.verb),
-                    VERB_OBJECTS[b.verb],
+                    verb_objects[b.verb],
                     _object,
                 )
             ask(
@@ -416,45 +420,45 @@ def make_questions(scene: Scene, states: list[FrameState], rng: random.Random):
                 f"What happened {word} the person {a.phrase(1)}?",
                 b,
                 [p for p in performed if p != a],
-                ACTIONS,
+                world.actions,
                 lambda x: _phrase(x, 1),
             )
     # Prediction: the action the repeated routine says comes next
     if scene.routine:
         nxt = scene.plan[-1]
-        if len(OBJECT_VERBS[nxt.obj]) >= MIN_CANDIDATES:
+        if len(object_verbs[nxt.obj]) >= MIN_CANDIDATES:
             ask(
                 "Prediction",
                 "T1",
                 f"What will the person do next with the {nxt.obj}?",
                 nxt.verb,
                 [],
-                tuple(OBJECT_VERBS[nxt.obj]),
+                tuple(object_verbs[nxt.obj]),
                 verb_phrase(nxt.obj, 0),
             )
-        if nxt.verb in ASKABLE_VERBS:
+        if nxt.verb in askable:
             ask(
                 "Prediction",
                 "T2",
                 f"Which object would the person {nxt.forms[0]} next?",
                 nxt.obj,
                 objects_for(nxt.verb),
-                VERB_OBJECTS[nxt.verb],
+                verb_objects[nxt.verb],
                 _object,
             )
 
     # Feasibility: the one reachable object that supports a verb
     def ask_reachable(template: str, reachable: list[str], exclude: str | None, when: str) -> None:
         usable = [o for o in reachable if o != exclude]
-        verbs = [v for v in ASKABLE_VERBS if sum(o in VERB_OBJECTS[v] for o in usable) == 1]
+        verbs = [v for v in askable if sum(o in verb_objects[v] for o in usable) == 1]
         if verbs:
             verb = rng.choice(verbs)
-            (obj,) = [o for o in usable if o in VERB_OBJECTS[verb]]
-            elsewhere = tuple(o for o in VERB_OBJECTS[verb] if o not in usable)
+            (obj,) = [o for o in usable if o in verb_objects[verb]]
+            elsewhere = tuple(o for o in verb_objects[verb] if o not in usable)
             ask(
                 "Feasibility",
                 template,
-                f"Which object is the person able to {VERB_FORMS[verb][0]} {when}?",
+                f"Which object is the person able to {verb_forms[verb][0]} {when}?",
                 obj,
                 [o for o in objects_for(verb) if o not in usable],
                 elsewhere,
@@ -478,17 +482,20 @@ def generate_split(
     numbers: Counter,
     max_per_type: int,
     renames: str | None = None,
+    worlds: Sequence[World] = (HOUSEHOLD,),
 ) -> list[dict]:
     """STAR question records until each type holds a quarter of ``n_questions``. ``taken`` (video
     ids) and ``numbers`` (question numbers per type) are shared by the splits, so that no video and no
     question id appears in two of them. ``renames`` (objects | verbs): each episode renames all of
-    them to held-out words (:func:`draw_renaming`), in its graphs, questions, answers and choices."""
+    them to held-out words (:func:`draw_renaming`), in its graphs, questions, answers and choices.
+    ``worlds``: the places, objects and verbs each episode is drawn from (one of them at random)."""
     quota = {t: n_questions // 4 + (1 if i < n_questions % 4 else 0) for i, t in enumerate(QUESTION_TYPES)}
     records: list[dict] = []
     while any(quota.values()):
-        scene = make_scene(rng)
+        world = worlds[0] if len(worlds) == 1 else rng.choice(worlds)  # one world draws no number: splits stay
+        scene = make_scene(rng, world)
         states = simulate(scene, rng)
-        questions = make_questions(scene, states, rng)
+        questions = make_questions(scene, states, rng, world)
         if not any(quota[t] and questions.get(t) for t in QUESTION_TYPES):
             continue
         rename = draw_renaming(renames, rng) if renames else NO_RENAMING
@@ -502,7 +509,7 @@ def generate_split(
         pace = rng.lognormvariate(0.0, 0.6)  # how many frames a state lasts, per episode
         for state in states:
             hold = 1 + int(rng.expovariate(1.0) * pace)
-            situation = writer.situation(scene, state, support, rng, rename)
+            situation = writer.situation(scene, state, support, rng, rename, world)
             for _ in range(hold):
                 situations.append((f"{frame:06d}", situation))
                 frame += rng.randint(3, 12)
@@ -532,13 +539,19 @@ def generate_split(
 
 
 def write_sample(
-    out: str | Path, seed: int, split_sizes: dict[str, int], per_type: int = 2, taken: set[str] | None = None
+    out: str | Path,
+    seed: int,
+    split_sizes: dict[str, int],
+    per_type: int = 2,
+    taken: set[str] | None = None,
+    worlds: Mapping[str, Sequence[World]] | None = None,
 ) -> dict[str, int]:
     """Writes ``STAR_{split}.json`` and ``mapping_annotations/`` into ``out`` (replaced atomically);
     each episode gets at most ``per_type`` questions of each type. Every split draws from its own
     random stream (seeded by ``seed`` and its name), so adding a split changes none of the others.
-    The splits named in ``NOVEL_SPLITS`` rename their objects or verbs to held-out words. The video
-    ids used are added to ``taken``, for a second dataset of the same sample."""
+    The splits named in ``NOVEL_SPLITS`` rename their objects or verbs to held-out words; a split
+    named in ``worlds`` is drawn from those worlds instead of the household. The video ids used are
+    added to ``taken``, for a second dataset of the same sample."""
     writer = StarWriter()
     taken = set() if taken is None else taken
     numbers: Counter = Counter()
@@ -546,7 +559,8 @@ def write_sample(
     with atomic_dir(out) as tmp:
         for split, n in split_sizes.items():
             rng = random.Random(f"{seed}/{split}")
-            records = generate_split(n, rng, writer, taken, numbers, per_type, NOVEL_SPLITS.get(split))
+            drawn_from = (worlds or {}).get(split, (HOUSEHOLD,))
+            records = generate_split(n, rng, writer, taken, numbers, per_type, NOVEL_SPLITS.get(split), drawn_from)
             (tmp / f"STAR_{split}.json").write_text(json.dumps(records), encoding="utf-8")
             sizes[split] = len(records)
         mapping = tmp / "mapping_annotations"  # after the splits: the held-out words have their ids

@@ -1,6 +1,7 @@
 """The household world both sample generators draw from: STAR's objects, relationships and verbs,
-the actions (verb-object pairs) each object affords, scenes of stations, and the person's frames
-over time. The question families and the dataset layouts live in ``star.py`` and ``agqa.py``."""
+the actions (verb-object pairs) each object affords (:data:`HOUSEHOLD`, a :class:`World`), scenes of
+stations, and the person's frames over time. The question families and the dataset layouts live in
+``star.py`` and ``agqa.py``; other worlds (the new rooms of ``rooms.py``) use the same scenes."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import random
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 OBJECTS = (
     "person",
@@ -201,19 +203,51 @@ SUPPORT = ("on", "beneath", "on_the_side_of", "above")
 class Action:
     verb: str
     obj: str
-
-    @property
-    def forms(self) -> tuple[str, str, str, str]:
-        return VERB_FORMS[self.verb]
+    forms: tuple[str, str, str, str]  # the verb's (base, past, participle, action-class phrase)
 
     def phrase(self, form: int) -> str:
         return f"{self.forms[form]} the {self.obj}"
 
 
-ACTIONS = tuple(Action(verb, obj) for verb in VERBS for obj in VERB_OBJECTS[verb])
-OBJECT_VERBS: dict[str, list[str]] = defaultdict(list)
-for _action in ACTIONS:
-    OBJECT_VERBS[_action.obj].append(_action.verb)
+@dataclass(frozen=True)
+class World:
+    """A vocabulary of places and what can be done there: the objects (the person first), fixtures
+    (where stations are), portable items (spread over the stations), each verb's forms, the objects it
+    acts on and the person's contact relation while it lasts. Scenes, frames and both datasets'
+    question families are built on any world; the sample's own is :data:`HOUSEHOLD`."""
+
+    objects: tuple[str, ...]
+    fixtures: tuple[str, ...]
+    portable: tuple[str, ...]
+    verb_forms: dict[str, tuple[str, str, str, str]]
+    verb_objects: dict[str, tuple[str, ...]]
+    contact: dict[str, str]
+    stations: tuple[int, int] = (2, 4)  # fixtures per scene
+    items: tuple[int, int] = (3, 6)  # portable items per scene
+
+    @property
+    def verbs(self) -> tuple[str, ...]:
+        return tuple(self.verb_forms)
+
+    @cached_property
+    def actions(self) -> tuple[Action, ...]:
+        return tuple(self.action(v, o) for v in self.verbs for o in self.verb_objects[v])
+
+    @cached_property
+    def object_verbs(self) -> dict[str, list[str]]:
+        """object -> the verbs that act on it, in verb order."""
+        out: dict[str, list[str]] = defaultdict(list)
+        for a in self.actions:
+            out[a.obj].append(a.verb)
+        return out
+
+    def action(self, verb: str, obj: str) -> Action:
+        return Action(verb, obj, self.verb_forms[verb])
+
+
+HOUSEHOLD = World(OBJECTS, FIXTURES, PORTABLE, VERB_FORMS, VERB_OBJECTS, CONTACT)
+ACTIONS = HOUSEHOLD.actions
+OBJECT_VERBS = HOUSEHOLD.object_verbs
 
 
 @dataclass
@@ -230,16 +264,17 @@ class Scene:
         return [o for objs in self.stations for o in objs]
 
 
-def make_scene(rng: random.Random) -> Scene:
-    """Random stations and an action plan over them (a repeated routine for Prediction episodes)."""
+def make_scene(rng: random.Random, world: World = HOUSEHOLD) -> Scene:
+    """Random stations of ``world`` and an action plan over them (a repeated routine for Prediction
+    episodes)."""
     while True:
-        fixtures = rng.sample(FIXTURES, rng.randint(2, 4))
-        items = rng.sample(PORTABLE, rng.randint(3, 6))
+        fixtures = rng.sample(world.fixtures, rng.randint(*world.stations))
+        items = rng.sample(world.portable, rng.randint(*world.items))
         stations = [[f] for f in fixtures]
         for item in items:
             rng.choice(stations).append(item)
         objects = {o for s in stations for o in s}
-        candidates = [a for a in ACTIONS if a.obj in objects]
+        candidates = [a for a in world.actions if a.obj in objects]
         if len(candidates) >= 6:
             break
     routine = rng.random() < 0.5
