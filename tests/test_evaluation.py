@@ -219,7 +219,7 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
     assert summary["accuracy"] == test["metrics"]["accuracy"]
     assert summary["mc_acc"] == test["metrics"]["multiple_choice_accuracy"]
     assert {"shuffled", "eval_s", "train_s"} <= set(summary)
-    assert summary["novel_rooms"] == saved["test_novel_rooms"]["metrics"]["accuracy"]
+    assert summary["rooms"] == saved["test_novel_rooms"]["metrics"]["accuracy"]
     assert summary["novel_obj"] == saved["test_novel_objects"]["metrics"]["accuracy"]
     assert summary["novel_verb"] == saved["test_novel_verbs"]["metrics"]["accuracy"]
 

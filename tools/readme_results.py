@@ -23,14 +23,14 @@ FIGURES = {
     "accuracy": "accuracy (open-ended answers, the benchmarks' rule)",
     "mc_acc": "multiple-choice accuracy (four choices)",
     "shuffled": "accuracy when each question gets another episode's graphs",
-    "novel_rooms": "accuracy in rooms the household never has, its objects and verbs unseen (`test_novel_rooms`)",
+    "rooms": "accuracy in rooms the household never has, its objects and verbs unseen (`test_novel_rooms`)",
     "novel_obj": "accuracy on objects no training episode has, household episodes relabelled (`test_novel_objects`)",
     "novel_verb": "accuracy on verbs no training episode has, household episodes relabelled (`test_novel_verbs`)",
     "agqa": "AGQA-format questions (`test_agqa`): accuracy",
     "agqa_bin": "AGQA-format binary questions (yes / no, before / after)",
     "agqa_open": "AGQA-format open questions (an object, an action, a relation)",
     "agqa_shuf": "AGQA-format binary questions with another episode's graphs (chance 0.5)",
-    "agqa_novel": "AGQA-format questions about relation-object pairs no training question names (`novel_comp`)",
+    "agqa_comp": "AGQA-format questions about relation-object pairs no training question names (`novel_comp`)",
     "reworded": "the AGQA-format test questions in wordings no training question has (`test_novel_phrasing`)",
 }
 TIMES = {"train_s": "stage-2 training time", "eval_s": "evaluation time, every split"}

@@ -27,7 +27,7 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
         "shuffled": split["shuffled_graphs"]["metrics"]["accuracy"],
     }
     for short, name in (
-        ("novel_rooms", "test_novel_rooms"),
+        ("rooms", "test_novel_rooms"),
         ("novel_obj", "test_novel_objects"),
         ("novel_verb", "test_novel_verbs"),
     ):
@@ -43,7 +43,7 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
             "agqa_shuf": shuffled["ans_type"].get("binary"),
         }
         if "novel composition" in by_type.get("novel_comp", {}):
-            out["agqa_novel"] = by_type["novel_comp"]["novel composition"]
+            out["agqa_comp"] = by_type["novel_comp"]["novel composition"]
     if "test_novel_phrasing" in result:
         out["reworded"] = result["test_novel_phrasing"]["metrics"]["accuracy"]
     return out | {"train_s": train.get("train_seconds"), "eval_s": round(eval_seconds, 1)}
