@@ -196,9 +196,9 @@ class Grounder:
         questions: Sequence[str] | None = None,
     ) -> list[Match | None]:
         """Per answer the label of its episode (``labels[i]``) it names; None without labels, and
-        for an answer the training answers gave without naming a label (*yes*). A match is
-        ``absent`` where the answer names a training label that the episode lacks and the question
-        (``questions[i]``, where given) does not name.
+        for an answer the training answers gave without naming a label (*yes*). With
+        ``grounding.absent_labels`` a match is ``absent`` where the answer names a training label
+        that the episode lacks and the question (``questions[i]``, where given) does not name.
         ``attention`` (per answer, the share of the question's node attention each label takes:
         :func:`attention_shares`) adds the graph path's pointer at ``grounding.pointer_weight``;
         without it, or at weight 0, text similarity alone decides."""
@@ -222,7 +222,7 @@ class Grounder:
             score = sims + weight * np.array([attention[i].share(c) for c in candidates]) if weight else sims
             best_run, best_label = np.unravel_index(int(np.argmax(score)), score.shape)
             chosen = float(sims[best_run, best_label])
-            trained = named_label(answer, self.training_labels)
+            trained = named_label(answer, self.training_labels) if self.params.absent_labels else None
             absent = trained is not None and (questions is None or named_label(questions[i], [trained]) is None)
             out.append(Match(candidates[best_label], chosen, False, runs[best_run][0], float(sims.max()), absent))
         return out
@@ -233,7 +233,7 @@ class Grounder:
         grounding is on is the caller's choice); else the answer as generated."""
         if match is None or match.exact:
             return answer
-        if match.closest < self.params.min_similarity and not (self.params.absent_labels and match.absent):
+        if match.closest < self.params.min_similarity and not match.absent:
             return answer
         end = "." if answer.rstrip().endswith(".") else ""
         return f"{match.before} {match.label}".strip() + end

@@ -51,16 +51,15 @@ ROOMS = {
 # household things any of these rooms may hold too
 KNOWN_FIXTURES = ("table", "floor", "door", "shelf", "chair", "window")
 KNOWN_PORTABLE = ("box", "towel", "cup/glass/bottle", "bag", "clothes", "phone/camera")
+OPENABLE = ("car", "garden shed", "filing cabinet", "chest freezer", "washing machine", "tumble dryer", "copier")
+WHEELED = ("bicycle", "lawnmower", "wheelbarrow")  # pushed, not carried
+CARRIED = tuple(o for _, portable in ROOMS.values() for o in portable if o not in WHEELED)
 # what each verb acts on in these rooms (household verbs keep their household objects as well)
 AFFORDANCES = {
-    "open": ("car", "garden shed", "filing cabinet", "chest freezer", "washing machine", "tumble dryer", "copier"),
-    "close": ("car", "garden shed", "filing cabinet", "chest freezer", "washing machine", "tumble dryer", "copier"),
-    "take": ("tire", "jerry can", "extension cord", "watering can", "rake", "shovel", "flowerpot", "garden hose",
-             "seed tray", "binder", "hole punch", "clipboard", "desk fan", "paper tray", "laundry basket",
-             "detergent", "steam iron", "hanger", "lint roller"),
-    "put": ("tire", "jerry can", "extension cord", "watering can", "rake", "shovel", "flowerpot", "garden hose",
-            "seed tray", "binder", "hole punch", "clipboard", "desk fan", "paper tray", "laundry basket",
-            "detergent", "steam iron", "hanger", "lint roller"),
+    "open": OPENABLE,
+    "close": OPENABLE,
+    "take": CARRIED,
+    "put": CARRIED,
     "hold": ("jerry can", "watering can", "rake", "shovel", "garden hose", "binder", "clipboard", "steam iron",
              "hanger", "lint roller"),
     "wash": ("car", "flowerpot", "birdbath", "bicycle"),
@@ -96,7 +95,6 @@ def room_world(room: str) -> World:
             verb_objects[verb] = tuple(dict.fromkeys(objects))
     verbs = {verb: forms[verb] for verb in verb_objects}
     return World(
-        objects=("person", *fixtures, *portable),
         fixtures=fixtures,
         portable=portable,
         verb_forms=verbs,

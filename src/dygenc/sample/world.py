@@ -211,12 +211,11 @@ class Action:
 
 @dataclass(frozen=True)
 class World:
-    """A vocabulary of places and what can be done there: the objects (the person first), fixtures
-    (where stations are), portable items (spread over the stations), each verb's forms, the objects it
-    acts on and the person's contact relation while it lasts. Scenes, frames and both datasets'
-    question families are built on any world; the sample's own is :data:`HOUSEHOLD`."""
+    """A vocabulary of places and what can be done there: fixtures (where stations are), portable
+    items (spread over the stations), each verb's forms, the objects it acts on and the person's
+    contact relation while it lasts. Scenes, frames and both datasets' question families are built
+    on any world; the sample's own is :data:`HOUSEHOLD`."""
 
-    objects: tuple[str, ...]
     fixtures: tuple[str, ...]
     portable: tuple[str, ...]
     verb_forms: dict[str, tuple[str, str, str, str]]
@@ -245,7 +244,7 @@ class World:
         return Action(verb, obj, self.verb_forms[verb])
 
 
-HOUSEHOLD = World(OBJECTS, FIXTURES, PORTABLE, VERB_FORMS, VERB_OBJECTS, CONTACT)
+HOUSEHOLD = World(FIXTURES, PORTABLE, VERB_FORMS, VERB_OBJECTS, CONTACT)
 ACTIONS = HOUSEHOLD.actions
 OBJECT_VERBS = HOUSEHOLD.object_verbs
 
