@@ -12,7 +12,9 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
   questions_per_type: 2         # at most this many questions of each type per episode
   agqa_train_questions: 4000    # AGQA-format questions over the same world, in data/agqa (0: none)
   agqa_test_questions: 400
-  agqa_questions_per_video: 8
+  agqa_questions_per_video: 8   # also the episode-format sample's
+  episode_train_questions: 2000 # AGQA's question families over episodes in the robot's format, in data/episodes (0: none)
+  episode_test_questions: 200
 
 prepare:
   dataset: star                 # star | agqa | episodes (the raw files' format)
@@ -32,6 +34,9 @@ prepare:
     agqa:
       dataset: agqa
       splits: {train: train, val: train, test_agqa: test, test_novel_phrasing: novel_phrasing}
+    episodes:
+      dataset: episodes
+      splits: {train: train, val: train, test_episodes: test}
   val_fraction: 0.1             # where val and train read one raw split: the share of its videos val takes
   max_graphs: 60                # questions with more unique graphs are dropped from the capped splits (the paper's cap)
   capped_splits: [train, val]
@@ -134,7 +139,7 @@ translation:                    # answering: labels no training episode has rena
   context_weight: 1.0           # a pair's score: text cosine + w x the share of the label's edge context the training label shares (0: cosine alone)
 
 evaluate:
-  splits: [test, test_agqa, test_novel_phrasing, test_novel_rooms, test_novel_objects, test_novel_verbs, val, val_novel_objects, val_novel_verbs]   # the first is reported; the val splits chose settings
+  splits: [test, test_agqa, test_episodes, test_novel_phrasing, test_novel_rooms, test_novel_objects, test_novel_verbs, val, val_novel_objects, val_novel_verbs]   # the first is reported; the val splits chose settings
   limit_questions: null         # the first N questions of each split only (costly variants)
   batch_size: 32
   max_new_tokens: 20

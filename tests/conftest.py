@@ -121,6 +121,10 @@ def prepared(tmp_path_factory):
                 "sample.agqa_train_questions=0",
                 "-S",
                 "sample.agqa_test_questions=0",
+                "-S",
+                "sample.episode_train_questions=0",
+                "-S",
+                "sample.episode_test_questions=0",
             ]
         )
         == 0
@@ -284,6 +288,8 @@ def make_tiny_project(root: Path, tiny_llm_dir: Path, items=("dvc.yaml", "params
         novel_questions=8,
         agqa_train_questions=32,
         agqa_test_questions=16,
+        episode_train_questions=16,
+        episode_test_questions=8,
     )
     params["model"].update(llm=str(tiny_llm_dir), graph_dim=32)
     params["model"]["gnn"].update(layers=2, heads=2, hidden_dim=32)

@@ -412,6 +412,9 @@ def test_generated_data_prepares_and_every_answer_follows_from_the_graphs(agqa_d
     assert sum(checked.values()) == stats["train"]["questions"] + 900 and len(checked) == 5
 
 
+_PARTICLE_LAST = re.compile(r"\b(?:pick up|lay down|put down|turn on|switch on) it\b")  # "pick it up", not "pick up it"
+
+
 def test_questions_reworded_and_in_held_out_wordings_are_the_same_questions(agqa_dir, tmp_path):
     """The mixed sample's AGQA part words each question in trained forms at random; its
     ``novel_phrasing`` split asks the test questions again with held-out forms, which no training
@@ -424,6 +427,7 @@ def test_questions_reworded_and_in_held_out_wordings_are_the_same_questions(agqa
         assert list(plain) == list(worded)
         assert all({**worded[q], "question": plain[q]["question"]} == plain[q] for q in plain)
         assert not any(held_out.search(r["question"]) for r in worded.values()), split
+        assert not [r for r in worded.values() if _PARTICLE_LAST.search(r["question"])], split
         changed = sum(worded[q]["question"] != plain[q]["question"] for q in plain) / len(plain)
         assert 0.3 < changed < 0.9, (split, changed)  # the templates' own wording stays one of the forms
     test, novel = questions(agqa_dir, "test"), questions(tmp_path / "worded", NOVEL_PHRASING)
@@ -431,6 +435,7 @@ def test_questions_reworded_and_in_held_out_wordings_are_the_same_questions(agqa
     for qid, record in novel.items():
         twin = test["test" + qid.removeprefix(NOVEL_PHRASING)]
         assert held_out.search(record["question"]) and {**record, "question": twin["question"]} == twin
+        assert not _PARTICLE_LAST.search(record["question"])
     graphs = tmp_path / "worded" / "AGQA_scene_graphs"
     assert (graphs / f"AGQA_{NOVEL_PHRASING}_stsgs.pkl").read_bytes() == (graphs / "AGQA_test_stsgs.pkl").read_bytes()
 

@@ -31,6 +31,10 @@ def pipeline(tmp_path_factory):
                 "sample.agqa_train_questions=32",
                 "-S",
                 "sample.agqa_test_questions=16",
+                "-S",
+                "sample.episode_train_questions=32",
+                "-S",
+                "sample.episode_test_questions=16",
             ]
         )
         == 0
@@ -70,11 +74,26 @@ def pipeline(tmp_path_factory):
 
 def test_prepare_writes_split_shards_and_stats(pipeline):
     stats = json.loads((pipeline / "prepare.json").read_text())
-    assert set(stats) == {"train", "val", "test", "test_agqa", "test_novel_phrasing", "test_novel_rooms", *NOVEL}
-    # train and val mix the STAR-format sample with the AGQA-format one in data/agqa; test is STAR's alone
-    assert (stats["train"]["source"], stats["val"]["source"]) == ("train + agqa/train", "val + agqa/train")
-    assert stats["train"]["questions"] + stats["val"]["questions"] == 40 + 20 + 32  # STAR's train and val, AGQA's train
-    assert stats["test"]["questions"] == 20 and stats["test_agqa"]["questions"] == 16
+    assert set(stats) == {
+        "train",
+        "val",
+        "test",
+        "test_agqa",
+        "test_episodes",
+        "test_novel_phrasing",
+        "test_novel_rooms",
+        *NOVEL,
+    }
+    # train and val mix the STAR-format sample with the AGQA-format one in data/agqa and the episodes in
+    # data/episodes; test is STAR's alone
+    assert stats["train"]["source"] == "train + agqa/train + episodes/train"
+    assert stats["val"]["source"] == "val + agqa/train + episodes/train"
+    # STAR's train and val, AGQA's train, the episodes' train
+    assert stats["train"]["questions"] + stats["val"]["questions"] == 40 + 20 + 32 + 32
+    assert (
+        stats["test"]["questions"] == 20
+        and stats["test_agqa"]["questions"] == stats["test_episodes"]["questions"] == 16
+    )
     assert stats["test_novel_objects"]["questions"] == stats["test_novel_verbs"]["questions"] == 8
     assert stats["test_novel_rooms"]["questions"] == 8
     assert stats["test_novel_objects"]["max_graphs_cap"] is None  # test splits are never capped
@@ -105,7 +124,16 @@ def assert_disjoint(members):
 
 def test_the_splits_share_no_video_and_no_question(pipeline):
     members = split_members(pipeline / "shards")
-    assert set(members) == {"train", "val", "test", "test_agqa", "test_novel_phrasing", "test_novel_rooms", *NOVEL}
+    assert set(members) == {
+        "train",
+        "val",
+        "test",
+        "test_agqa",
+        "test_episodes",
+        "test_novel_phrasing",
+        "test_novel_rooms",
+        *NOVEL,
+    }
     # test_novel_phrasing asks test_agqa's questions about the same videos in held-out wordings
     reworded = members.pop("test_novel_phrasing")
     assert reworded[0] == members["test_agqa"][0] and len(reworded[1]) == len(members["test_agqa"][1])
@@ -230,15 +258,20 @@ def test_the_paper_profile_overlays_params_yaml():
 
 
 def test_a_split_fed_by_two_datasets_takes_their_episodes_in_turn(pipeline):
-    """train mixes the STAR-format sample and data/agqa from its first episodes on, not one after
-    the other (an epoch that reads a share of the split sees both)."""
+    """train mixes the STAR-format sample, data/agqa and data/episodes from its first episodes on,
+    not one after the other (an epoch that reads a share of the split sees all three)."""
     from dygenc.data.shards import iter_episodes
 
+    def kind(question) -> str:
+        if not question.categories:
+            return "star"
+        return "episodes" if question.question_id.startswith("episodes_") else "agqa"
+
     first = [e for e, _ in itertools.islice(iter_episodes(pipeline / "shards" / "train"), 6)]
-    kinds = ["agqa" if e.questions[0].categories else "star" for e in first]
-    assert set(kinds) == {"star", "agqa"}  # one after the other would start with all of STAR's 8 episodes
+    # one after the other would start with all of STAR's 8 episodes
+    assert {kind(e.questions[0]) for e in first} == {"star", "agqa", "episodes"}
     index = json.loads((pipeline / "shards" / "train" / "index.json").read_text())
-    assert index["dataset"] == "star+agqa"
+    assert index["dataset"] == "star+agqa+episodes"
 
 
 def test_a_further_dataset_needs_its_folder(pipeline, tmp_path, capsys):

@@ -216,12 +216,13 @@ def test_evaluate_stage_writes_metrics_predictions_and_plots(prepared, tiny_para
         test["llm_input_tokens"]["graph"] / test["llm_input_tokens"]["full_text"]
     )
     summary = json.loads((tmp_path / "metrics" / "summary.json").read_text())
-    assert summary["accuracy"] == test["metrics"]["accuracy"]
-    assert summary["mc_acc"] == test["metrics"]["multiple_choice_accuracy"]
+    # the headline rounds each figure to four places, so that `dvc metrics show` stays narrow
+    assert summary["accuracy"] == round(test["metrics"]["accuracy"], 4)
+    assert summary["mc_acc"] == round(test["metrics"]["multiple_choice_accuracy"], 4)
     assert {"shuffled", "eval_s", "train_s"} <= set(summary)
-    assert summary["rooms"] == saved["test_novel_rooms"]["metrics"]["accuracy"]
-    assert summary["novel_obj"] == saved["test_novel_objects"]["metrics"]["accuracy"]
-    assert summary["novel_verb"] == saved["test_novel_verbs"]["metrics"]["accuracy"]
+    assert summary["rooms"] == round(saved["test_novel_rooms"]["metrics"]["accuracy"], 4)
+    assert summary["novel_obj"] == round(saved["test_novel_objects"]["metrics"]["accuracy"], 4)
+    assert summary["novel_verb"] == round(saved["test_novel_verbs"]["metrics"]["accuracy"], 4)
 
 
 def test_metrics_of_a_record():

@@ -31,6 +31,7 @@ FIGURES = {
     "agqa_open": "AGQA-format open questions (an object, an action, a relation)",
     "agqa_shuf": "AGQA-format binary questions with another episode's graphs (chance 0.5)",
     "agqa_comp": "AGQA-format questions about relation-object pairs no training question names (`novel_comp`)",
+    "episodes": "AGQA's question families over episodes in the robot's format, STAR's labels (`test_episodes`)",
     "reworded": "the AGQA-format test questions in wordings no training question has (`test_novel_phrasing`)",
 }
 TIMES = {"train_s": "stage-2 training time", "eval_s": "evaluation time, every split"}
@@ -74,6 +75,7 @@ def agqa_table(evaluation: dict) -> str:
     for split, name in (
         ("test_agqa", "this demo, `test_agqa`"),
         ("test_novel_phrasing", "this demo, `test_novel_phrasing`"),
+        ("test_episodes", "this demo, `test_episodes`"),
     ):
         if split in evaluation:
             by_type = evaluation[split]["by_type"]["accuracy"]

@@ -40,6 +40,8 @@ class SampleParams:
     agqa_train_questions: int
     agqa_test_questions: int
     agqa_questions_per_video: int
+    episode_train_questions: int
+    episode_test_questions: int
 
 
 @dataclass

@@ -1,5 +1,6 @@
 """``dygenc sample DIR``: the embedded sample (``make sample`` runs it): STAR-format questions in
-``DIR`` and AGQA-format questions over the same world in ``DIR/agqa``; or data in AGQA 2.0's layout
+``DIR``, AGQA-format questions over the same world in ``DIR/agqa`` and AGQA's question families over
+episodes in the robot's format in ``DIR/episodes``; or data in AGQA 2.0's layout
 alone, at any size and AGQA's density of questions per video (``--format agqa``)."""
 
 from __future__ import annotations
@@ -73,4 +74,11 @@ def main(args: argparse.Namespace, params: Params) -> None:
                 novel_phrasing=True,
             )
             print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in mixed.items())} to {args.dir / 'agqa'}")
+        robot = {"train": cfg.episode_train_questions, "test": cfg.episode_test_questions}
+        if any(robot.values()):
+            from dygenc.sample.episodes import write_episode_sample
+
+            out = args.dir / "episodes"
+            written_episodes = write_episode_sample(out, cfg.seed, robot, cfg.agqa_questions_per_video, taken)
+            print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in written_episodes.items())} to {out}")
     print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in written.items())} to {args.dir}")

@@ -5,9 +5,11 @@ One JSON object per line::
     {"episode_id": "...",
      "frames": [{"t": 0.0, "nodes": [{"id": "p", "label": "person"}, ...],
                  "edges": [{"source": "p", "target": "f", "label": "open"}, ...]}, ...],
-     "qa": [{"question": "...", "answer": "...", "type": "...", "choices": [...]}]}
+     "qa": [{"question": "...", "answer": "...", "type": "...", "choices": [...],
+             "categories": {"semantic": ["object"], ...}}]}
 
-``t`` is any increasing number; ``qa`` may be absent and ``answer``/``type``/``choices`` are optional.
+``t`` is any increasing number; ``qa`` may be absent and ``answer``/``type``/``choices`` are optional,
+as are ``categories`` (group -> names, e.g. AGQA's reasoning categories: evaluation reports each).
 A frame may carry its own ``frame_id``; otherwise its position in the file is used.
 """
 
@@ -88,9 +90,23 @@ def parse_episode(obj: object, where: str) -> tuple[str, list[Frame], list[Quest
                 answer=normalize_answer(answer) if answer is not None else None,
                 type=_string(item, "type", qwhere, optional=True),
                 choices=[normalize_answer(_as_string(c, f"choices[{k}]", qwhere)) for k, c in enumerate(choices)],
+                categories=_categories(item, qwhere),
             )
         )
     return episode_id, frames, questions
+
+
+def _categories(item: dict, where: str) -> dict[str, list[str]]:
+    """A question's optional ``categories``: group name -> the names it is counted under."""
+    value = item.get("categories") or {}
+    if not isinstance(value, dict):
+        raise DataError(f"{where}: field 'categories' must map group names to lists of strings")
+    out = {}
+    for group, names in value.items():
+        if not isinstance(names, list):
+            raise DataError(f"{where}: categories[{group!r}] must be a list of strings, got {json.dumps(names)}")
+        out[group] = [_as_string(name, f"categories[{group!r}]", where) for name in names]
+    return out
 
 
 def _string(obj: dict, name: str, where: str, optional: bool = False) -> str | None:

@@ -18,8 +18,8 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
     each): on the reported split (test) accuracy, multiple-choice accuracy and accuracy with another
     episode's graphs; the open-vocabulary test splits' accuracy (new rooms, relabelled objects and verbs); on the AGQA-format test split
     accuracy overall, binary, open, binary with another episode's graphs and on AGQA's novel
-    compositions (where it has them), and its questions in held-out wordings; training and
-    evaluation time. Per type figures and the compression stay in ``metrics/eval.json``."""
+    compositions (where it has them), and its questions in held-out wordings; the same question
+    families over episodes in the robot's format (``test_episodes``); training and evaluation time. Per type figures and the compression stay in ``metrics/eval.json``."""
     split = result[result["split"]]
     out = {
         "accuracy": split["metrics"]["accuracy"],
@@ -44,8 +44,11 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
         }
         if "novel composition" in by_type.get("novel_comp", {}):
             out["agqa_comp"] = by_type["novel_comp"]["novel composition"]
+    if "test_episodes" in result:
+        out["episodes"] = result["test_episodes"]["metrics"]["accuracy"]
     if "test_novel_phrasing" in result:
         out["reworded"] = result["test_novel_phrasing"]["metrics"]["accuracy"]
+    out = {key: None if value is None else round(value, 4) for key, value in out.items()}  # one short column each
     return out | {"train_s": train.get("train_seconds"), "eval_s": round(eval_seconds, 1)}
 
 

@@ -196,13 +196,15 @@ class ActionSpan:
 @dataclass
 class Video:
     """A generated video: per frame (time order) its id, seconds and the person's relations to each
-    object (``object -> kind -> relation names``, verbs under ``verb``), and the actions performed."""
+    object (``object -> kind -> relation names``, verbs under ``verb``), the actions performed and
+    the scene's stations."""
 
     video_id: str
     frame_ids: list[str]
     secs: list[float]
     relations: list[dict[str, dict[str, list[str]]]]
     actions: list[ActionSpan]
+    stations: list[list[str]]  # the scene's stations, each its fixture first
 
 
 def _frame_relations(scene, state, rng: random.Random) -> dict[str, dict[str, list[str]]]:
@@ -244,7 +246,7 @@ def make_video(video_id: str, rng: random.Random) -> Video:
     states = simulate(scene, rng, STATION_SPATIAL)
     pace = rng.lognormvariate(0.3, 0.45)  # frames per state, per video: AGQA's length spread
     frame = rng.randint(0, 40)
-    video = Video(video_id, [], [], [], [])
+    video = Video(video_id, [], [], [], [], stations)
     for state in states:
         first = len(video.frame_ids)
         relations = _frame_relations(scene, state, rng)

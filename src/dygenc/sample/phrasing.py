@@ -58,7 +58,8 @@ CLAUSES = tuple(
 RULES = CLAUSES + (
     # verbs, each form keeps its gerund / base pair: a question names one lemma once or twice
     Rule(r"\btaking\b", ("taking", "picking up"), ("grabbing",)),
-    Rule(r"\btake\b", ("take", "pick up"), ("grab",)),
+    Rule(r"\btake it\b", ("take it", "pick it up"), ("grab it",)),  # a particle verb's object goes between
+    Rule(r"\btake\b(?! it\b)", ("take", "pick up"), ("grab",)),
     Rule(r"\bputting down\b", ("putting down", "laying down"), ("placing",)),
     Rule(r"\bput down\b", ("put down", "lay down"), ("place",)),
     Rule(r"\bclosing\b", ("closing",), ("shutting",)),

@@ -1,0 +1,136 @@
+"""AGQA's question families over episodes in the robot's own format, labelled as the STAR-format
+sample labels its graphs.
+
+The videos and questions are the AGQA-format sample's (:mod:`dygenc.sample.agqa`): the same
+household world, templates, balancing and trained wordings. What differs is how the scenes are
+written, as a robot's perception writes them and :mod:`dygenc.data.episodes` reads them:
+
+- each frame is a graph of the person and the objects in view, with the world's own labels
+  (``cup/glass/bottle``, ``sofa/couch``), never AGQA's short names;
+- an edge person -> object per relation that holds, in STAR's class names (``in_front_of``,
+  ``looking_at``, ``holding``) and the verb acted (``take``); no negative relation
+  (``not_looking_at``, ``not_contacting``) is written, as perception writes none;
+- an edge object -> object for a thing resting on its station's fixture (``on``, ``above`` ...),
+  while nobody holds it;
+- a question is asked over the whole episode, as a robot asks, not over the frames AGQA's
+  ``sg_grounding`` names (each answer is computed over the frames its question's words name), and
+  an answer names objects by the episode's labels (*"taking a cup/glass/bottle"*).
+
+Written into the output folder (replaced atomically): ``{split}.jsonl`` for ``train`` and
+``test``, one episode per line, each question with its ``type`` (binary / open) and AGQA's
+``categories``. Each video draws from its own random stream.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import re
+from pathlib import Path
+
+from dygenc.data.agqa import NOVEL_COMP
+from dygenc.io import atomic_dir
+from dygenc.sample.agqa import NAME, NOT_CONTACT, Video, make_video, video_questions
+from dygenc.sample.phrasing import reword
+from dygenc.sample.world import SUPPORT, new_video_id
+
+SPLITS = ("train", "test")
+WRITTEN_ATTENTION = ("looking_at",)  # the attention relations written; the others are absences
+# AGQA's short names of the objects whose labels are longer ("cup" -> "cup/glass/bottle")
+_LABEL_OF = {short: label for label, short in NAME.items() if short != label}
+_SHORT_NAME = re.compile(r"\b(" + "|".join(sorted(map(re.escape, _LABEL_OF), key=len, reverse=True)) + r")\b")
+
+
+def labelled(answer: str) -> str:
+    """An answer with every object named by its label: "taking a cup" -> "taking a cup/glass/bottle"."""
+    return _SHORT_NAME.sub(lambda m: _LABEL_OF[m.group(1)], answer)
+
+
+def frames(video: Video, support: dict[str, tuple[str, str]]) -> list[dict]:
+    """The episode's frames: ``support`` maps a portable thing to (relation, the fixture it rests on)."""
+    out = []
+    for frame_id, secs, relations in zip(video.frame_ids, video.secs, video.relations):
+        ids = {"person": "p"} | {obj: f"o{i}" for i, obj in enumerate(relations, 1)}
+        edges = []
+        for obj, kinds in relations.items():
+            names = [
+                *kinds["spatial"],
+                *(name for name in kinds["attention"] if name in WRITTEN_ATTENTION),
+                *(name for name in kinds["contact"] if name not in NOT_CONTACT),
+                *kinds["verb"],
+            ]
+            edges += [{"source": "p", "target": ids[obj], "label": name} for name in names]
+        for item, (relation, base) in support.items():
+            held = item in relations and any(c not in NOT_CONTACT for c in relations[item]["contact"])
+            if item in relations and base in relations and not held:
+                edges.append({"source": ids[item], "target": ids[base], "label": relation})
+        out.append(
+            {
+                "frame_id": frame_id,
+                "t": secs,
+                "nodes": [{"id": i, "label": obj} for obj, i in ids.items()],
+                "edges": edges,
+            }
+        )
+    return out
+
+
+def question_item(question_id: str, record: dict, wording: random.Random) -> dict:
+    """One ``qa`` item from an AGQA question record: in trained wordings, its answer labelled."""
+    return {
+        "question_id": question_id,
+        "question": reword(record["question"], wording),
+        "answer": labelled(record["answer"]),
+        "type": record["ans_type"],
+        "categories": {
+            "global": record["global"],
+            "semantic": [record["semantic"]],
+            "structural": [record["structural"]],
+            "ans_type": [record["ans_type"]],
+            "novel_comp": [NOVEL_COMP[record["novel_comp"]]],
+        },
+    }
+
+
+def episodes(split: str, questions: int, per_video: int, seed: int, taken: set[str]):
+    """The split's episode records, one per video of ``per_video`` questions (the last ones fewer)."""
+    videos = -(-questions // per_video) if questions > 0 else 0
+    video_ids = random.Random(f"{seed}/episodes/{split}/video-ids")
+    written = 0
+    for index in range(videos):
+        quota = questions // videos + (1 if index < questions % videos else 0)
+        rng = random.Random(f"{seed}/episodes/{split}/{index}")
+        video_id = new_video_id(video_ids, taken)
+        while True:  # a scene too plain for its quota is drawn again
+            video = make_video(video_id, rng)
+            records = video_questions(video, split, quota, rng)
+            if records is not None:
+                break
+        support = {item: (rng.choice(SUPPORT), station[0]) for station in video.stations for item in station[1:]}
+        qa = []
+        for record in records:
+            wording = random.Random(f"{seed}/episodes/{split}/wording/{written}")
+            qa.append(question_item(f"episodes_{split}{written:07d}", record, wording))
+            written += 1
+        yield {"episode_id": video_id, "frames": frames(video, support), "qa": qa}
+
+
+def write_episode_sample(
+    out: str | Path, seed: int, split_sizes: dict[str, int], per_video: int, taken: set[str] | None = None
+) -> dict[str, int]:
+    """Writes ``{split}.jsonl`` into ``out`` (replaced atomically) for ``split_sizes`` (``train`` /
+    ``test`` -> questions); ``taken``: video ids other datasets of the sample use, never drawn.
+    Returns the questions written per split."""
+    unknown = set(split_sizes) - set(SPLITS)
+    if unknown:
+        raise ValueError(f"the episode sample has the splits {', '.join(SPLITS)}, not {', '.join(sorted(unknown))}")
+    taken = set() if taken is None else taken
+    written = {}
+    with atomic_dir(out) as tmp:
+        for split, n in split_sizes.items():
+            with open(tmp / f"{split}.jsonl", "w", encoding="utf-8") as handle:
+                written[split] = 0
+                for episode in episodes(split, n, per_video, seed, taken):
+                    handle.write(json.dumps(episode) + "\n")
+                    written[split] += len(episode["qa"])
+    return written
