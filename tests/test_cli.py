@@ -9,6 +9,16 @@ from dygenc.cli import main
 from dygenc.sample.star import NOVEL_SPLITS as NOVEL
 
 PROJECT_PARAMS = Path(__file__).resolve().parents[1] / "params.yaml"
+OUTPUT_SPLITS = {
+    "train",
+    "val",
+    "test",
+    "test_agqa",
+    "test_episodes",
+    "test_novel_phrasing",
+    "test_novel_rooms",
+    *NOVEL,
+}
 
 
 @pytest.fixture(scope="module")
@@ -74,16 +84,7 @@ def pipeline(tmp_path_factory):
 
 def test_prepare_writes_split_shards_and_stats(pipeline):
     stats = json.loads((pipeline / "prepare.json").read_text())
-    assert set(stats) == {
-        "train",
-        "val",
-        "test",
-        "test_agqa",
-        "test_episodes",
-        "test_novel_phrasing",
-        "test_novel_rooms",
-        *NOVEL,
-    }
+    assert set(stats) == OUTPUT_SPLITS
     # train and val mix the STAR-format sample with the AGQA-format one in data/agqa and the episodes in
     # data/episodes; test is STAR's alone
     assert stats["train"]["source"] == "train + agqa/train + episodes/train"
@@ -124,16 +125,7 @@ def assert_disjoint(members):
 
 def test_the_splits_share_no_video_and_no_question(pipeline):
     members = split_members(pipeline / "shards")
-    assert set(members) == {
-        "train",
-        "val",
-        "test",
-        "test_agqa",
-        "test_episodes",
-        "test_novel_phrasing",
-        "test_novel_rooms",
-        *NOVEL,
-    }
+    assert set(members) == OUTPUT_SPLITS
     # test_novel_phrasing asks test_agqa's questions about the same videos in held-out wordings
     reworded = members.pop("test_novel_phrasing")
     assert reworded[0] == members["test_agqa"][0] and len(reworded[1]) == len(members["test_agqa"][1])

@@ -1085,31 +1085,32 @@ def split_videos(split: str, questions: int) -> int:
     return max(1, round(questions * total_videos / total_questions))
 
 
-def generate_split(
+def questioned_videos(
     split: str,
     questions: int,
     seed: int,
     video_ids: random.Random,
     taken: set[str],
     questions_per_video: int | None = None,
-) -> Iterator[tuple[str, dict, list[dict]]]:
-    """(video id, scene graph, question records) per video of one split, in order: AGQA 2.0's
-    questions per video, or ``questions_per_video``.
+    stream: str = "",
+) -> Iterator[tuple[Video, list[dict], random.Random]]:
+    """(video, question records, the video's random stream, for what is drawn after) per video of
+    one split, in order: AGQA 2.0's questions per video, or ``questions_per_video``.
 
-    Each video has its own random stream (seeded by ``seed``, the split and its index), so a
-    video's content does not depend on the ones before it.
+    Each video has its own random stream (seeded by ``seed``, ``stream``, the split and its index),
+    so a video's content does not depend on the ones before it.
     """
     videos = split_videos(split, questions) if questions_per_video is None else -(-questions // questions_per_video)
     for index in range(videos):
         quota = questions // videos + (1 if index < questions % videos else 0)
-        rng = random.Random(f"{seed}/{split}/{index}")
+        rng = random.Random(f"{seed}/{stream}{split}/{index}")
         video_id = new_video_id(video_ids, taken)
         while True:  # a scene too plain for its quota is drawn again
             video = make_video(video_id, rng)
             records = video_questions(video, split, quota, rng)
             if records is not None:
                 break
-        yield video_id, scene_graph(video, split, rng), records
+        yield video, records, rng
 
 
 NOVEL_PHRASING = "novel_phrasing"  # the test questions again, in held-out wordings
@@ -1164,11 +1165,11 @@ def write_split(
                 written += 1
             chunk.clear()
 
-        for index, (video_id, graph, records) in enumerate(
-            generate_split(split, questions, seed, video_ids, taken, questions_per_video)
-        ):
+        videos = questioned_videos(split, questions, seed, video_ids, taken, questions_per_video)
+        for index, (video, records, rng) in enumerate(videos):
+            graph = scene_graph(video, split, rng)
             for name in names:
-                graphs[name].add(video_id, graph)
+                graphs[name].add(video.video_id, graph)
             chunk += records
             if (index + 1) % CHUNK_VIDEOS == 0:
                 flush()

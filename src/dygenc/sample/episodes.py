@@ -30,9 +30,9 @@ from pathlib import Path
 
 from dygenc.data.agqa import NOVEL_COMP
 from dygenc.io import atomic_dir
-from dygenc.sample.agqa import NAME, NOT_CONTACT, Video, make_video, video_questions
+from dygenc.sample.agqa import NAME, NOT_CONTACT, Video, questioned_videos
 from dygenc.sample.phrasing import reword
-from dygenc.sample.world import SUPPORT, new_video_id
+from dygenc.sample.world import SUPPORT
 
 SPLITS = ("train", "test")
 WRITTEN_ATTENTION = ("looking_at",)  # the attention relations written; the others are absences
@@ -94,25 +94,16 @@ def question_item(question_id: str, record: dict, wording: random.Random) -> dic
 
 def episodes(split: str, questions: int, per_video: int, seed: int, taken: set[str]):
     """The split's episode records, one per video of ``per_video`` questions (the last ones fewer)."""
-    videos = -(-questions // per_video) if questions > 0 else 0
     video_ids = random.Random(f"{seed}/episodes/{split}/video-ids")
     written = 0
-    for index in range(videos):
-        quota = questions // videos + (1 if index < questions % videos else 0)
-        rng = random.Random(f"{seed}/episodes/{split}/{index}")
-        video_id = new_video_id(video_ids, taken)
-        while True:  # a scene too plain for its quota is drawn again
-            video = make_video(video_id, rng)
-            records = video_questions(video, split, quota, rng)
-            if records is not None:
-                break
+    for video, records, rng in questioned_videos(split, questions, seed, video_ids, taken, per_video, "episodes/"):
         support = {item: (rng.choice(SUPPORT), station[0]) for station in video.stations for item in station[1:]}
         qa = []
         for record in records:
             wording = random.Random(f"{seed}/episodes/{split}/wording/{written}")
             qa.append(question_item(f"episodes_{split}{written:07d}", record, wording))
             written += 1
-        yield {"episode_id": video_id, "frames": frames(video, support), "qa": qa}
+        yield {"episode_id": video.video_id, "frames": frames(video, support), "qa": qa}
 
 
 def write_episode_sample(
