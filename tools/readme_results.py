@@ -18,7 +18,7 @@ BEGIN = "<!-- results: written by tools/readme_results.py from metrics/summary.j
 END = "<!-- end of results -->"
 AGQA_BEGIN = "<!-- AGQA results: written by tools/readme_results.py from metrics/eval.json -->"
 AGQA_END = "<!-- end of AGQA results -->"
-# the headline's keys, in the order the table shows them
+# the headline's keys (and AGQA's novel compositions, from eval.json), in the order the table shows them
 FIGURES = {
     "accuracy": "accuracy (open-ended answers, the benchmarks' rule)",
     "mc_acc": "multiple-choice accuracy (four choices)",
@@ -63,7 +63,11 @@ def table(summary: dict, evaluation: dict) -> str:
     rows = [("accuracy (open-ended answers, the benchmarks' rule)", f"**{summary['accuracy']:.3f}**")]
     if types and all(isinstance(v, float) for v in types.values()):
         rows.append((f"accuracy per type: {' / '.join(types)}", " / ".join(f"{v:.2f}" for v in types.values())))
-    rows += [(name, f"{summary[key]:.3f}") for key, name in FIGURES.items() if key in summary and key != "accuracy"]
+    figures = dict(summary)
+    novel_comp = evaluation.get("test_agqa", {}).get("by_type", {}).get("accuracy", {}).get("novel_comp", {})
+    if "novel composition" in novel_comp:  # too few questions for the headline: eval.json has it
+        figures["agqa_comp"] = novel_comp["novel composition"]
+    rows += [(name, f"{figures[key]:.3f}") for key, name in FIGURES.items() if key in figures and key != "accuracy"]
     rows.append(("the graphs' LLM input against the same graphs as text", f"{reported['compression']:.3f}x"))
     rows += [(name, f"{summary[key]:.0f} s") for key, name in TIMES.items() if key in summary]
     return "\n".join(["| test split | |", "|---|---|", *(f"| {name} | {value} |" for name, value in rows)])

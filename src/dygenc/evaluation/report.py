@@ -17,9 +17,10 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
     """The figures a terminal shows at a glance (short names: `dvc metrics show` prints one column
     each): on the reported split (test) accuracy, multiple-choice accuracy and accuracy with another
     episode's graphs; the open-vocabulary test splits' accuracy (new rooms, relabelled objects and verbs); on the AGQA-format test split
-    accuracy overall, binary, open, binary with another episode's graphs and on AGQA's novel
-    compositions (where it has them), and its questions in held-out wordings; the same question
-    families over episodes in the robot's format (``test_episodes``); training and evaluation time. Per type figures and the compression stay in ``metrics/eval.json``."""
+    accuracy overall, binary, open, binary with another episode's graphs, and its questions in
+    held-out wordings; the same question
+    families over episodes in the robot's format (``test_episodes``); training and evaluation time. Per type figures, AGQA's novel compositions and the compression stay
+    in ``metrics/eval.json``."""
     split = result[result["split"]]
     out = {
         "accuracy": split["metrics"]["accuracy"],
@@ -42,8 +43,6 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
             "agqa_open": by_type["ans_type"].get("open"),
             "agqa_shuf": shuffled["ans_type"].get("binary"),
         }
-        if "novel composition" in by_type.get("novel_comp", {}):
-            out["agqa_comp"] = by_type["novel_comp"]["novel composition"]
     if "test_episodes" in result:
         out["episodes"] = result["test_episodes"]["metrics"]["accuracy"]
     if "test_novel_phrasing" in result:
