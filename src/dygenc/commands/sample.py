@@ -38,6 +38,10 @@ def split_sizes(cfg: SampleParams, fmt: str) -> dict[str, int]:
     return sizes | {split: cfg.novel_questions for split in novel if cfg.novel_questions}
 
 
+def report(written: dict[str, int], where: Path) -> None:
+    print(f"sample: wrote {', '.join(f'{n} {split} questions' for split, n in written.items())} to {where}")
+
+
 def main(args: argparse.Namespace, params: Params) -> None:
     from dygenc.errors import ParamsError
 
@@ -59,7 +63,7 @@ def main(args: argparse.Namespace, params: Params) -> None:
         from dygenc.sample.agqa import write_agqa_sample
         from dygenc.sample.star import write_sample
 
-        taken: set[str] = set()  # video ids: none in both datasets
+        taken: set[str] = set()  # video ids: none in two datasets
         worlds = {rooms.SPLIT: rooms.NOVEL_ROOMS}
         written = write_sample(args.dir, cfg.seed, sizes, cfg.questions_per_type, taken, worlds)
         agqa = {"train": cfg.agqa_train_questions, "test": cfg.agqa_test_questions}
@@ -73,12 +77,11 @@ def main(args: argparse.Namespace, params: Params) -> None:
                 reworded=True,
                 novel_phrasing=True,
             )
-            print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in mixed.items())} to {args.dir / 'agqa'}")
-        robot = {"train": cfg.episode_train_questions, "test": cfg.episode_test_questions}
-        if any(robot.values()):
+            report(mixed, args.dir / "agqa")
+        episodes = {"train": cfg.episode_train_questions, "test": cfg.episode_test_questions}
+        if any(episodes.values()):
             from dygenc.sample.episodes import write_episode_sample
 
             out = args.dir / "episodes"
-            written_episodes = write_episode_sample(out, cfg.seed, robot, cfg.agqa_questions_per_video, taken)
-            print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in written_episodes.items())} to {out}")
-    print(f"sample: wrote {', '.join(f'{n} {s} questions' for s, n in written.items())} to {args.dir}")
+            report(write_episode_sample(out, cfg.seed, episodes, cfg.agqa_questions_per_video, taken), out)
+    report(written, args.dir)

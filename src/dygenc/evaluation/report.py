@@ -18,9 +18,9 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
     each): on the reported split (test) accuracy, multiple-choice accuracy and accuracy with another
     episode's graphs; the open-vocabulary test splits' accuracy (new rooms, relabelled objects and verbs); on the AGQA-format test split
     accuracy overall, binary, open, binary with another episode's graphs, and its questions in
-    held-out wordings; the same question
-    families over episodes in the robot's format (``test_episodes``); training and evaluation time. Per type figures, AGQA's novel compositions and the compression stay
-    in ``metrics/eval.json``."""
+    held-out wordings; the same question families over episodes in the robot's format
+    (``test_episodes``); training and evaluation time, each figure rounded to four places. Per type
+    figures, AGQA's novel compositions and the compression stay in ``metrics/eval.json``."""
     split = result[result["split"]]
     out = {
         "accuracy": split["metrics"]["accuracy"],
@@ -47,7 +47,7 @@ def headline(result: dict, train: dict, eval_seconds: float) -> dict:
         out["episodes"] = result["test_episodes"]["metrics"]["accuracy"]
     if "test_novel_phrasing" in result:
         out["reworded"] = result["test_novel_phrasing"]["metrics"]["accuracy"]
-    out = {key: None if value is None else round(value, 4) for key, value in out.items()}  # one short column each
+    out = {key: None if value is None else round(value, 4) for key, value in out.items()}
     return out | {"train_s": train.get("train_seconds"), "eval_s": round(eval_seconds, 1)}
 
 

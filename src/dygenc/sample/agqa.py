@@ -127,6 +127,11 @@ NOVEL_COMPOSITIONS = {("holding", "dish"), ("touching", "box"), ("sitting_on", "
 MIN_LONGER = 1.5  # duration questions compare actions whose lengths differ at least this much
 
 
+def in_contact(kinds: dict[str, list[str]]) -> bool:
+    """Whether a frame's relations to an object (``kind -> names``) include a contact."""
+    return any(name not in NOT_CONTACT for name in kinds["contact"])
+
+
 def contact_of(verb: str) -> str:
     """The contact relation a verb shows in Action Genome's classes (watching touches nothing)."""
     relation = CONTACT[verb]
@@ -450,7 +455,7 @@ class VideoQuestions:
                 for kind in ("attention", "spatial", "contact"):
                     for name in kinds[kind]:
                         self.rel[name, obj].append(i)
-                if any(name not in NOT_CONTACT for name in kinds["contact"]):
+                if in_contact(kinds):
                     self.rel["contact", obj].append(i)
                 for verb in kinds["verb"]:
                     self.verb[verb, obj].append(i)

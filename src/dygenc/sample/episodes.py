@@ -28,9 +28,9 @@ import random
 import re
 from pathlib import Path
 
-from dygenc.data.agqa import NOVEL_COMP
+from dygenc.data.agqa import parse_question
 from dygenc.io import atomic_dir
-from dygenc.sample.agqa import NAME, NOT_CONTACT, Video, questioned_videos
+from dygenc.sample.agqa import NAME, NOT_CONTACT, Video, in_contact, questioned_videos
 from dygenc.sample.phrasing import reword
 from dygenc.sample.world import SUPPORT
 
@@ -61,8 +61,7 @@ def frames(video: Video, support: dict[str, tuple[str, str]]) -> list[dict]:
             ]
             edges += [{"source": "p", "target": ids[obj], "label": name} for name in names]
         for item, (relation, base) in support.items():
-            held = item in relations and any(c not in NOT_CONTACT for c in relations[item]["contact"])
-            if item in relations and base in relations and not held:
+            if item in relations and base in relations and not in_contact(relations[item]):
                 edges.append({"source": ids[item], "target": ids[base], "label": relation})
         out.append(
             {
@@ -76,19 +75,15 @@ def frames(video: Video, support: dict[str, tuple[str, str]]) -> list[dict]:
 
 
 def question_item(question_id: str, record: dict, wording: random.Random) -> dict:
-    """One ``qa`` item from an AGQA question record: in trained wordings, its answer labelled."""
+    """One ``qa`` item from an AGQA question record: in trained wordings, its answer labelled, its
+    categories as the AGQA reader makes them."""
+    question, _, _ = parse_question(question_id, record, f"episode question {question_id}")
     return {
         "question_id": question_id,
         "question": reword(record["question"], wording),
         "answer": labelled(record["answer"]),
         "type": record["ans_type"],
-        "categories": {
-            "global": record["global"],
-            "semantic": [record["semantic"]],
-            "structural": [record["structural"]],
-            "ans_type": [record["ans_type"]],
-            "novel_comp": [NOVEL_COMP[record["novel_comp"]]],
-        },
+        "categories": question.categories,
     }
 
 
