@@ -1,4 +1,5 @@
 import json
+import random
 import re
 from collections import Counter
 from pathlib import Path
@@ -16,7 +17,9 @@ from dygenc.sample.agqa import (
     PLURAL,
     REL_FORMS,
     VERB_FORMS,
+    VideoQuestions,
     it_phrase,
+    make_video,
     split_videos,
     write_agqa_sample,
 )
@@ -316,6 +319,7 @@ ORACLE = [
         ),
     ),
     (rf"What did they (?P<v>{V})", lambda s, m: one(s.verbed(VERB_OF_BASE[m["v"]]))),
+    (rf"Did they (?P<v>{V}) the (?P<o>\w+)", lambda s, m: yes(m["o"] in s.verbed(VERB_OF_BASE[m["v"]]))),
     (
         rf"Did they (?P<v>{V}) the (?P<x>\w+) or the (?P<y>\w+)",
         lambda s, m: one({m["x"], m["y"]} & s.verbed(VERB_OF_BASE[m["v"]])),
@@ -375,6 +379,34 @@ def oracle(episode, question) -> str:
     assert len(matches) == 1, question.question
     pattern, answer = matches[0]
     return answer(Seen(episode, question), pattern.fullmatch(question.question))
+
+
+def test_action_questions_deny_other_actions_on_objects_in_view():
+    """*Did they close the door?* is asked of objects the video shows, never in a relation's words
+    (*hold*, *sit on*: obj_exists asks those); a *no* is often another verb on an object the person
+    acted on (they opened the door)."""
+    rng = random.Random(0)
+    answers, other_verb = Counter(), 0
+    for i in range(30):
+        video = make_video(f"V{i}", rng)
+        maker = VideoQuestions(video, "train")
+        acted = {span.action.obj for span in video.actions}
+        for answer, (verb, obj) in maker.candidates("act_exists"):
+            question = maker.render("act_exists", (verb, obj)).question
+            assert obj in maker.present and not re.match(rf"Did they (?:{R}) ", question), question
+            assert (answer == "Yes") == any(
+                span.action.verb == verb and span.action.obj == obj for span in video.actions
+            )
+            answers[answer] += 1
+            other_verb += answer == "No" and obj in acted
+    assert answers["Yes"] and other_verb > 0.2 * answers["No"]
+
+
+def test_short_videos_are_a_few_actions_one_frame_per_state():
+    rng = random.Random(1)
+    for i in range(20):
+        video = make_video(f"V{i}", rng, short=True)
+        assert 2 <= len(video.actions) <= 3 and len(video.frame_ids) <= 13  # 3 x (walk, wait, act twice), then rest
 
 
 def test_generated_data_prepares_and_every_answer_follows_from_the_graphs(agqa_dir, tmp_path):

@@ -83,5 +83,6 @@ def main(args: argparse.Namespace, params: Params) -> None:
             from dygenc.sample.episodes import write_episode_sample
 
             out = args.dir / "episodes"
-            report(write_episode_sample(out, cfg.seed, episodes, cfg.agqa_questions_per_video, taken), out)
+            per_video, short = cfg.agqa_questions_per_video, cfg.episode_short_share
+            report(write_episode_sample(out, cfg.seed, episodes, per_video, taken, short), out)
     report(written, args.dir)

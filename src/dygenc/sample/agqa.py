@@ -123,6 +123,8 @@ REL_FORMS = {
 }
 _RELATION_OF = {participle: relation for relation, (_, participle) in REL_FORMS.items()}
 NOT_CONTACT = ("not_contacting", "other_relationship")
+# verbs worded as a relation is ("Did they hold a cup?" asks the holding relation): no action question asks them
+RELATION_VERBS = {verb for verb, forms in VERB_FORMS.items() if forms[0] in {base for base, _ in REL_FORMS.values()}}
 NOVEL_COMPOSITIONS = {("holding", "dish"), ("touching", "box"), ("sitting_on", "bed"), ("looking_at", "laptop")}
 MIN_LONGER = 1.5  # duration questions compare actions whose lengths differ at least this much
 
@@ -239,17 +241,18 @@ def _frame_relations(scene, state, rng: random.Random) -> dict[str, dict[str, li
     return out
 
 
-def make_video(video_id: str, rng: random.Random) -> Video:
-    """One video: the stations of a scene of the sample's world, 4-9 actions there (a Charades
-    video has ~7), each graph state held for a few frames."""
+def make_video(video_id: str, rng: random.Random, short: bool = False) -> Video:
+    """One video: the stations of a scene of the sample's world, 3-9 actions there (a Charades
+    video has ~7), each graph state held for a few frames; ``short``: 2-3 actions, each graph
+    state one frame (the key frames a robot's perception keeps)."""
     stations = make_scene(rng).stations
     candidates = [a for a in ACTIONS if any(a.obj in objects for objects in stations)]
     plan: list[Action] = []
-    for _ in range(rng.randint(3, 9)):
+    for _ in range(rng.randint(2, 3) if short else rng.randint(3, 9)):
         plan.append(rng.choice([a for a in candidates if not plan or a != plan[-1]]))
     scene = Scene(stations, routine=False, plan=plan)
     states = simulate(scene, rng, STATION_SPATIAL)
-    pace = rng.lognormvariate(0.3, 0.45)  # frames per state, per video: AGQA's length spread
+    pace = 0.0 if short else rng.lognormvariate(0.3, 0.45)  # frames per state, per video: AGQA's length spread
     frame = rng.randint(0, 40)
     video = Video(video_id, [], [], [], [], stations)
     for state in states:
@@ -421,6 +424,8 @@ TEMPLATES = (
     Template("act_order_choose", ("action-recognition", "sequencing"), "action", "compare", True, 4, 0.08),
     Template("act_first_verify", ("action-recognition", "superlative"), "action", "verify", True, 3, 0.05),
     Template("act_or_choose", ("action-recognition",), "action", "choose", False, 3, 0.05),
+    # whether an action on an object in view was done: "no" mostly another verb on an object acted on
+    Template("act_exists", ("action-recognition", "exists"), "action", "verify", True, 2, 0.06),
 )
 _TEMPLATE = {t.name: t for t in TEMPLATES}
 
@@ -784,6 +789,20 @@ class VideoQuestions:
         grounding = self._whole(text, {f"the {NAME[obj]}": self.object_ids(obj, self.all)})
         return Rendered(text, program, f"{OBJECT_ID[obj]}-{VERB_ID[first]}-{VERB_ID[second]}", grounding)
 
+    def _c_act_exists(self):
+        performed = {s.action for s in self.video.actions}
+        for obj in sorted(self.present):
+            for verb in OBJECT_VERBS.get(obj, ()):
+                if verb not in RELATION_VERBS:
+                    yield _yes_no(Action(verb, obj, VERB_FORMS[verb]) in performed), (verb, obj)
+
+    def _r_act_exists(self, verb, obj):
+        action = ACTION_ID[Action(verb, obj, VERB_FORMS[verb])]
+        text = f"Did they {VERB_FORMS[verb][0]} the {NAME[obj]}?"
+        program = f"Exists({action}, Iterate(video, actions))"
+        grounding = self._whole(text, {f"the {NAME[obj]}": self.object_ids(obj, self.all)})
+        return Rendered(text, program, f"yes-no-{action}", grounding)
+
     def _durations(self):
         # an action still going when the video ends has no visible end: its length is not asked
         ended = [s for s in self.unique if s.last + 1 < len(self.video.frame_ids)]
@@ -1098,9 +1117,11 @@ def questioned_videos(
     taken: set[str],
     questions_per_video: int | None = None,
     stream: str = "",
+    short_share: float = 0.0,
 ) -> Iterator[tuple[Video, list[dict], random.Random]]:
     """(video, question records, the video's random stream, for what is drawn after) per video of
-    one split, in order: AGQA 2.0's questions per video, or ``questions_per_video``.
+    one split, in order: AGQA 2.0's questions per video, or ``questions_per_video``; a
+    ``short_share`` of the videos short (:func:`make_video`).
 
     Each video has its own random stream (seeded by ``seed``, ``stream``, the split and its index),
     so a video's content does not depend on the ones before it.
@@ -1110,8 +1131,9 @@ def questioned_videos(
         quota = questions // videos + (1 if index < questions % videos else 0)
         rng = random.Random(f"{seed}/{stream}{split}/{index}")
         video_id = new_video_id(video_ids, taken)
+        short = rng.random() < short_share
         while True:  # a scene too plain for its quota is drawn again
-            video = make_video(video_id, rng)
+            video = make_video(video_id, rng, short)
             records = video_questions(video, split, quota, rng)
             if records is not None:
                 break

@@ -87,11 +87,13 @@ def question_item(question_id: str, record: dict, wording: random.Random) -> dic
     }
 
 
-def episodes(split: str, questions: int, per_video: int, seed: int, taken: set[str]):
-    """The split's episode records, one per video of ``per_video`` questions (the last ones fewer)."""
+def episodes(split: str, questions: int, per_video: int, seed: int, taken: set[str], short_share: float):
+    """The split's episode records, one per video of ``per_video`` questions (the last ones fewer),
+    a ``short_share`` of them short (:func:`dygenc.sample.agqa.make_video`)."""
     video_ids = random.Random(f"{seed}/episodes/{split}/video-ids")
     written = 0
-    for video, records, rng in questioned_videos(split, questions, seed, video_ids, taken, per_video, "episodes/"):
+    videos = questioned_videos(split, questions, seed, video_ids, taken, per_video, "episodes/", short_share)
+    for video, records, rng in videos:
         support = {item: (rng.choice(SUPPORT), station[0]) for station in video.stations for item in station[1:]}
         qa = []
         for record in records:
@@ -102,11 +104,16 @@ def episodes(split: str, questions: int, per_video: int, seed: int, taken: set[s
 
 
 def write_episode_sample(
-    out: str | Path, seed: int, split_sizes: dict[str, int], per_video: int, taken: set[str] | None = None
+    out: str | Path,
+    seed: int,
+    split_sizes: dict[str, int],
+    per_video: int,
+    taken: set[str] | None = None,
+    short_share: float = 0.0,
 ) -> dict[str, int]:
     """Writes ``{split}.jsonl`` into ``out`` (replaced atomically) for ``split_sizes`` (``train`` /
-    ``test`` -> questions); ``taken``: video ids other datasets of the sample use, never drawn.
-    Returns the questions written per split."""
+    ``test`` -> questions); ``taken``: video ids other datasets of the sample use, never drawn; a
+    ``short_share`` of the episodes short. Returns the questions written per split."""
     unknown = set(split_sizes) - set(SPLITS)
     if unknown:
         raise ValueError(f"the episode sample has the splits {', '.join(SPLITS)}, not {', '.join(sorted(unknown))}")
@@ -116,7 +123,7 @@ def write_episode_sample(
         for split, n in split_sizes.items():
             with open(tmp / f"{split}.jsonl", "w", encoding="utf-8") as handle:
                 written[split] = 0
-                for episode in episodes(split, n, per_video, seed, taken):
+                for episode in episodes(split, n, per_video, seed, taken, short_share):
                     handle.write(json.dumps(episode) + "\n")
                     written[split] += len(episode["qa"])
     return written
