@@ -138,6 +138,7 @@ translation:                    # answering: labels no training episode has rena
   objects: true                 # unseen node labels (false: the paper)
   actions: true                 # unseen actions (false: the paper)
   context_weight: 1.0           # a pair's score: text cosine + w x the share of the label's edge context the training label shares (0: cosine alone)
+  choices: true                 # a choice naming an object or verb its episode lacks is renamed to a free training label too (false: the episode's labels alone)
 
 evaluate:
   splits: [test, test_agqa, test_episodes, test_novel_phrasing, test_novel_rooms, test_novel_objects, test_novel_verbs, val, val_novel_objects, val_novel_verbs]   # the first is reported; the val splits chose settings

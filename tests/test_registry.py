@@ -229,7 +229,7 @@ def test_explain_names_the_node_and_the_attended_frames(saved_model):
     from dygenc.params import TranslationParams
 
     model_dir, params = saved_model
-    untranslated = TranslationParams(objects=False, actions=False, context_weight=0.0)
+    untranslated = TranslationParams(objects=False, actions=False, context_weight=0.0, choices=False)
     answerer = Answerer(model_dir, replace(AnswerSettings.from_params(params), translation=untranslated))
     ep = fetching()
     (plain,) = answerer.answer_episode(ep)
@@ -262,7 +262,7 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
         grounding=GroundingParams(
             enabled=True, min_similarity=-1.0, pointer_weight=0.0, actions=True, absent_labels=True
         ),
-        translation=TranslationParams(objects=False, actions=False, context_weight=0.0),
+        translation=TranslationParams(objects=False, actions=False, context_weight=0.0, choices=False),
     )
     answerer = Answerer(model_dir, settings)
     answerer.prompts.decode = lambda ids: ["picked up the teapot", "turned on the coffee maker"][: len(ids)]

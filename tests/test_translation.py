@@ -1,8 +1,10 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
 from dygenc.data.embeddings import Embedder
-from dygenc.data.graphs import Frame, Graph, Question, label_contexts
+from dygenc.data.graphs import Frame, Graph, Question, inflect_like, label_contexts
 from dygenc.data.shards import QuestionSample
 from dygenc.params import TranslationParams
 from dygenc.translation import Translation, Translator, Vocabulary, pair_greedily
@@ -28,8 +30,8 @@ def embedder(tmp_path_factory):
     return Embedder("sentence-transformers/all-MiniLM-L6-v2", "float64", tmp_path_factory.mktemp("cache"))
 
 
-def translator(embedder, objects=True, actions=True, weight=1.0, config=None):
-    params = TranslationParams(objects=objects, actions=actions, context_weight=weight)
+def translator(embedder, objects=True, actions=True, weight=1.0, config=None, choices=True):
+    params = TranslationParams(objects=objects, actions=actions, context_weight=weight, choices=choices)
     vocabulary = {"object_contexts": OBJECTS, "action_contexts": ACTIONS, "relation_labels": RELATIONS}
     return Translator.for_model(embedder, params, vocabulary if config is None else config)
 
@@ -99,6 +101,33 @@ def test_a_translated_question_is_asked_in_training_labels_whole(embedder):
     assert sample.question.question.endswith("wiped the whiteboard?")  # the episode's own is untouched
     assert translation.label("cup") == "mug" and translation.label("book") == "book"
     assert translation.action("wash") == "wipe" and translation.action("take") == "take"
+
+
+def test_choices_naming_what_the_episode_lacks_are_asked_in_free_training_labels_too(embedder):
+    """A distractor's unseen object or verb would stay an unseen word beside a right choice in
+    training words (a cue); it takes a training label the episode's translation leaves free, and
+    the episode's own translation does not change."""
+    sample = wiping()
+    choices = ["Sipped from the mug.", "The kettle.", "Polished the book.", "The book.", "Took the mug."]
+    sample = dataclasses.replace(sample, question=dataclasses.replace(sample.question, choices=choices))
+    (asked,), (translation,) = translator(embedder)([sample])
+    assert translation.objects == {"mug": "cup", "whiteboard": "table"}  # as without the choices
+    assert translation.actions == {"sip": "drink", "wipe": "wash"}
+    # free: neither the episode's labels (book) nor what its translation took (cup, table; drink, wash)
+    assert translation.choice_objects == {"kettle": "door"}
+    assert set(translation.choice_actions) == {"polish"} and translation.choice_actions["polish"] in {"take", "open"}
+    polished = inflect_like(translation.choice_actions["polish"], "polished").capitalize()
+    assert asked.question.choices == [
+        "Drank from the cup.",
+        "The door.",
+        f"{polished} the book.",
+        "The book.",
+        "Took the cup.",
+    ]
+    # greedy answers are told back through the episode's translation alone
+    assert translation.restore("The door.", "door") == "The door."
+    off = translator(embedder, choices=False).translation(sample.frames, choices)
+    assert off.objects == translation.objects and not off.choice_objects and not off.choice_actions
 
 
 def test_an_answer_in_training_labels_is_told_in_the_episodes_own():

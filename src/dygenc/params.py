@@ -153,6 +153,7 @@ class TranslationParams:
     objects: bool
     actions: bool
     context_weight: float
+    choices: bool
 
 
 @dataclass

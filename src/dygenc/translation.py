@@ -16,16 +16,19 @@ then answers about an episode made of labels it was trained on, the edge it must
 verb it knows, and the answer's labels are renamed back: its object to the episode's own label,
 its verb to the unseen action in the inflection it was generated in, with the action's particle
 (*Washed the table.* → *Wiped the whiteboard.*). The translation is drawn from the episode's own
-graphs alone, never its questions or answers: a robot's episode is translated the same way.
+graphs alone, never its questions or answers: a robot's episode is translated the same way. A
+multiple-choice question's choices may name things the episode lacks: those take training labels
+the episode's translation leaves free, so that every choice is asked in training words.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections import Counter
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Collection, Iterable, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -43,8 +46,20 @@ from dygenc.data.graphs import (
     verb_lemmas,
 )
 from dygenc.data.shards import QuestionSample
-from dygenc.grounding import GroundedAnswer, Grounder, LabelAttention, Match, with_verb
+from dygenc.grounding import ARTICLES, GroundedAnswer, Grounder, LabelAttention, Match, with_verb
 from dygenc.params import TranslationParams
+
+PARTICLES = frozenset({"down", "up", "on", "onto", "off", "in", "into", "out", "from", "through", "at", "with", "away"})
+
+
+def renamed_words(objects: dict[str, str], actions: dict[str, str]) -> dict[str, str]:
+    """The words a text is renamed by: each label of ``objects`` and every form of each verb of
+    ``actions`` (to the new verb's form of the same inflection, as grounding inflects: the past
+    where a form is ambiguous)."""
+    words = dict(objects)
+    for old, new in actions.items():
+        words.update({form: inflect_like(new, form) for form in verb_forms(old.split()[0])})
+    return words
 
 
 def rename_sample(sample: QuestionSample, objects: dict[str, str], actions: dict[str, str]) -> QuestionSample:
@@ -52,10 +67,8 @@ def rename_sample(sample: QuestionSample, objects: dict[str, str], actions: dict
     graphs, question, answer and choices (times and structure unchanged, so its Laplacian PE stays
     valid). A renamed action's new label replaces the old one whole on the edges (*set down* →
     *put*); in the texts every form of the old verb takes the new verb's form of the same
-    inflection (as grounding inflects: the past where a form is ambiguous)."""
-    words = dict(objects)
-    for old, new in actions.items():
-        words.update({form: inflect_like(new, form) for form in verb_forms(old.split()[0])})
+    inflection (:func:`renamed_words`)."""
+    words = renamed_words(objects, actions)
 
     def graph(g: Graph) -> Graph:
         if not actions:
@@ -93,17 +106,28 @@ def pair_greedily(similarity: np.ndarray) -> list[tuple[int, int]]:
 @dataclass(frozen=True)
 class Translation:
     """One episode's renaming into the training vocabulary: unseen node label -> training label
-    (``objects``), unseen action -> training action (``actions``)."""
+    (``objects``), unseen action -> training action (``actions``); and for its choices alone, the
+    unseen objects and verbs they name that the episode does not have (``choice_objects``,
+    ``choice_actions``)."""
 
     objects: dict[str, str]
     actions: dict[str, str]
+    choice_objects: dict[str, str] = field(default_factory=dict)
+    choice_actions: dict[str, str] = field(default_factory=dict)
 
     def __bool__(self) -> bool:
-        return bool(self.objects or self.actions)
+        return bool(self.objects or self.actions or self.choice_objects or self.choice_actions)
 
     def apply(self, sample: QuestionSample) -> QuestionSample:
         """The question in training labels: graphs, question, answer and choices."""
-        return rename_sample(sample, self.objects, self.actions) if self else sample
+        if not self:
+            return sample
+        renamed = rename_sample(sample, self.objects, self.actions)
+        if not (self.choice_objects or self.choice_actions):
+            return renamed
+        words = renamed_words(self.choice_objects, self.choice_actions)
+        choices = [rename_text(c, words) for c in renamed.question.choices]
+        return dataclasses.replace(renamed, question=dataclasses.replace(renamed.question, choices=choices))
 
     def label(self, label: str | None) -> str | None:
         """The episode's own label of a training label the translation put in its place."""
@@ -183,26 +207,58 @@ class Translator:
     def __bool__(self) -> bool:
         return bool(self.objects or self.actions)
 
-    def translation(self, frames: Sequence[Frame]) -> Translation:
-        """The translation of an episode's graph sequence."""
+    def translation(self, frames: Sequence[Frame], choices: Sequence[str] = ()) -> Translation:
+        """The translation of an episode's graph sequence, and of what its question's ``choices``
+        name beyond it. A distractor naming a thing the episode lacks would otherwise keep its unseen
+        word while the right choice is asked in a training one: it takes a training label too, one
+        the episode's translation leaves free, by its words alone (the episode shows nothing of it)."""
         objects, actions = label_contexts(frames, self.relations)
         labels = episode_labels(frames) if self.objects else []
+        own_objects = self._pair({label: objects.get(label, set()) for label in labels}, self.objects)
+        own_actions = self._pair(actions if self.actions else {}, self.actions)
+        outside_objects, outside_verbs = self._outside(choices, labels, actions) if self.params.choices else ({}, {})
         return Translation(
-            self._pair({label: objects.get(label, set()) for label in labels}, self.objects),
-            self._pair(actions if self.actions else {}, self.actions),
+            own_objects,
+            own_actions,
+            self._pair(outside_objects, self.objects, taken={*labels, *own_objects.values()}),
+            self._pair(outside_verbs, self.actions, taken={*actions, *own_actions.values()}),
         )
 
     def __call__(self, samples: Sequence[QuestionSample]) -> tuple[list[QuestionSample], list[Translation]]:
-        """The questions in training labels, with each one's translation (of its own frames)."""
-        translations = [self.translation(s.frames) if self else NO_TRANSLATION for s in samples]
+        """The questions in training labels, with each one's translation (of its own frames and choices)."""
+        translations = [self.translation(s.frames, s.question.choices) if self else NO_TRANSLATION for s in samples]
         return [t.apply(s) for t, s in zip(translations, samples)], translations
 
-    def _pair(self, seen: dict[str, set[str]], known: Vocabulary) -> dict[str, str]:
+    def _outside(
+        self, choices: Sequence[str], labels: Sequence[str], actions: Iterable[str]
+    ) -> tuple[dict[str, set[str]], dict[str, set[str]]]:
+        """The unseen objects and verbs ``choices`` name that neither the episode (its ``labels``,
+        its ``actions``) nor training has, each with an empty context. A choice names an object
+        (*The kettle.*) or an action on one (*Polished the kettle.*, *Set down the kettle.*): a verb
+        first, then any particles, then the object."""
+        known_verbs = {a.split()[0] for a in [*self.actions.contexts, *actions]}
+        objects: dict[str, set[str]] = {}
+        verbs: dict[str, set[str]] = {}
+        for choice in choices:
+            words = normalize_answer(choice).split()
+            opening = choice.split()[0].lower() if choice.split() else ""
+            acted = len(words) > 1 and opening not in ARTICLES and bool(verb_lemmas(words[0]))  # "The ...": an object
+            if acted:
+                lemmas = verb_lemmas(words[0])
+                if self.actions and not known_verbs.intersection(lemmas):
+                    verbs[lemmas[0]] = set()
+                words = list(itertools.dropwhile(lambda w: w in PARTICLES, words[1:]))
+            label = " ".join(words)
+            if self.objects and label and label not in self.objects.contexts and label not in labels:
+                objects[label] = set()
+        return objects, verbs
+
+    def _pair(self, seen: dict[str, set[str]], known: Vocabulary, taken: Collection[str] = ()) -> dict[str, str]:
         """Each label of ``seen`` (label -> what the episode shows it with) that ``known`` lacks to a
-        distinct known label the episode does not use: the best pairs first by cosine +
+        distinct known label neither ``seen`` nor ``taken`` holds: the best pairs first by cosine +
         ``translation.context_weight`` x :meth:`Vocabulary.fit`."""
         unseen = [label for label in seen if label not in known.contexts]
-        free = [label for label in known.contexts if label not in seen]
+        free = [label for label in known.contexts if label not in seen and label not in taken]
         if not unseen or not free:
             return {}
         vectors = self.embedder.embed([*unseen, *free])
