@@ -123,7 +123,7 @@ REL_FORMS = {
 }
 _RELATION_OF = {participle: relation for relation, (_, participle) in REL_FORMS.items()}
 NOT_CONTACT = ("not_contacting", "other_relationship")
-# verbs worded as a relation is ("Did they hold a cup?" asks the holding relation): no action question asks them
+# verbs worded as a relation ("Did they hold a cup?" asks the holding relation): no action question asks them
 RELATION_VERBS = {verb for verb, forms in VERB_FORMS.items() if forms[0] in {base for base, _ in REL_FORMS.values()}}
 NOVEL_COMPOSITIONS = {("holding", "dish"), ("touching", "box"), ("sitting_on", "bed"), ("looking_at", "laptop")}
 MIN_LONGER = 1.5  # duration questions compare actions whose lengths differ at least this much
@@ -424,7 +424,7 @@ TEMPLATES = (
     Template("act_order_choose", ("action-recognition", "sequencing"), "action", "compare", True, 4, 0.08),
     Template("act_first_verify", ("action-recognition", "superlative"), "action", "verify", True, 3, 0.05),
     Template("act_or_choose", ("action-recognition",), "action", "choose", False, 3, 0.05),
-    # whether an action on an object in view was done: "no" mostly another verb on an object acted on
+    # whether an action on an object in view was done: a "no" often another verb on an object acted on
     Template("act_exists", ("action-recognition", "exists"), "action", "verify", True, 2, 0.06),
 )
 _TEMPLATE = {t.name: t for t in TEMPLATES}
