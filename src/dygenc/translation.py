@@ -199,6 +199,9 @@ class Translator:
         self.relations = frozenset(relations)
         self.objects = Vocabulary(objects if params.objects else None)
         self.actions = Vocabulary(actions if params.actions else None)
+        self.action_verbs = {
+            action.split()[0] for action in self.actions.contexts
+        }  # a particle's verb: "switch on" -> "switch"
 
     @classmethod
     def for_model(cls, embedder: Embedder, params: TranslationParams, config: dict) -> Translator:
@@ -236,15 +239,14 @@ class Translator:
         its ``actions``) nor training has, each with an empty context. A choice names an object
         (*The kettle.*) or an action on one (*Polished the kettle.*, *Set down the kettle.*): a verb
         first, then any particles, then the object."""
-        known_verbs = {a.split()[0] for a in [*self.actions.contexts, *actions]}
+        known_verbs = self.action_verbs | {action.split()[0] for action in actions}
         objects: dict[str, set[str]] = {}
         verbs: dict[str, set[str]] = {}
         for choice in choices:
             words = normalize_answer(choice).split()
-            opening = choice.split()[0].lower() if choice.split() else ""
-            acted = len(words) > 1 and opening not in ARTICLES and bool(verb_lemmas(words[0]))  # "The ...": an object
-            if acted:
-                lemmas = verb_lemmas(words[0])
+            names_object = (choice.lower().split() or [""])[0] in ARTICLES  # "The kettle."
+            lemmas = verb_lemmas(words[0]) if len(words) > 1 and not names_object else ()
+            if lemmas:
                 if self.actions and not known_verbs.intersection(lemmas):
                     verbs[lemmas[0]] = set()
                 words = list(itertools.dropwhile(lambda w: w in PARTICLES, words[1:]))

@@ -468,6 +468,7 @@ class VideoQuestions:
         for span in video.actions:
             counts[span.action] += 1
         self.unique = [s for s in video.actions if counts[s.action] == 1]  # named without ambiguity
+        self.performed = set(counts)
         self.ranges = [
             (s, when, r)
             for s in self.unique
@@ -774,11 +775,10 @@ class VideoQuestions:
         return Rendered(text, program, f"{which}-{ACTION_ID[span.action]}", self._whole(text, {}))
 
     def _c_act_or_choose(self):
-        performed = {s.action for s in self.video.actions}
         for span in self.unique:
             obj = span.action.obj
             for verb in OBJECT_VERBS[obj]:
-                if Action(verb, obj, VERB_FORMS[verb]) not in performed:
+                if Action(verb, obj, VERB_FORMS[verb]) not in self.performed:
                     answer = f"{VERB_FORMS[span.action.verb][1]} the {NAME[obj]}"
                     yield answer, (obj, span.action.verb, verb, span)
                     yield answer, (obj, verb, span.action.verb, span)
@@ -790,11 +790,10 @@ class VideoQuestions:
         return Rendered(text, program, f"{OBJECT_ID[obj]}-{VERB_ID[first]}-{VERB_ID[second]}", grounding)
 
     def _c_act_exists(self):
-        performed = {s.action for s in self.video.actions}
         for obj in sorted(self.present):
             for verb in OBJECT_VERBS.get(obj, ()):
                 if verb not in RELATION_VERBS:
-                    yield _yes_no(Action(verb, obj, VERB_FORMS[verb]) in performed), (verb, obj)
+                    yield _yes_no(Action(verb, obj, VERB_FORMS[verb]) in self.performed), (verb, obj)
 
     def _r_act_exists(self, verb, obj):
         action = ACTION_ID[Action(verb, obj, VERB_FORMS[verb])]
