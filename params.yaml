@@ -16,6 +16,7 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
   episode_train_questions: 2000 # AGQA's question families over episodes in the robot's format, in data/episodes (0: none)
   episode_test_questions: 200
   episode_short_share: 0.4      # the share of episodes with 2-3 actions, one frame per graph state (a robot's key frames)
+  episode_perceived_share: 0.3  # the share of episodes worded as perception words a scene (blue cup, in front of, put down)
 
 prepare:
   dataset: star                 # star | agqa | episodes (the raw files' format)

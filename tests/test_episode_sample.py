@@ -1,17 +1,22 @@
 """The episode-format sample: AGQA's question families over episodes labelled as STAR labels them."""
 
 import json
+import re
+from pathlib import Path
 
 import pytest
 
 from dygenc.data.episodes import parse_episode, read_episodes
-from dygenc.data.graphs import DropCounts
-from dygenc.errors import DataError
+from dygenc.data.graphs import DropCounts, names_action
+from dygenc.errors import DataError, ParamsError
 from dygenc.evaluation.metrics import accuracy_by_type
+from dygenc.params import load_params
 from dygenc.sample.agqa import AG_CONTACT, NAME, NOT_CONTACT
 from dygenc.sample.episodes import labelled, write_episode_sample
-from dygenc.sample.world import OBJECTS, RELATIONSHIPS, SUPPORT, VERBS
+from dygenc.sample.star import NOVEL_OBJECTS, OBJECT_SYNONYMS
+from dygenc.sample.world import ATTRIBUTES, OBJECTS, RELATIONSHIPS, SUPPORT, VERB_FORMS, VERBS
 
+PROJECT = Path(__file__).resolve().parents[1]
 NEGATIVE = {*NOT_CONTACT, "not_looking_at", "unsure"}
 CONTACT = set(AG_CONTACT) - set(NOT_CONTACT)
 
@@ -94,3 +99,48 @@ def test_unknown_splits_are_refused_before_writing(tmp_path):
     with pytest.raises(ValueError, match="the episode sample has the splits train, test, not val"):
         write_episode_sample(tmp_path / "out", 0, {"val": 4}, 8)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_share_of_episodes_is_worded_as_perception_words_a_scene(tmp_path):
+    """Perceived episodes name objects by their short names, some with an attribute (*blue cup*,
+    *box with a lid*), relations in plain words that never read as an action, actions as verb
+    phrases with their particle; their answers name the episode's own labels. The other episodes
+    are the same, byte for byte, as a sample without them (the wording draws from its own stream)."""
+    plain = write_episode_sample(tmp_path / "plain", 3, {"train": 160}, 8, short_share=0.4)
+    mixed = write_episode_sample(tmp_path / "mixed", 3, {"train": 160}, 8, short_share=0.4, perceived_share=0.5)
+    assert plain == mixed
+    before = (tmp_path / "plain" / "train.jsonl").read_text().splitlines()
+    after = (tmp_path / "mixed" / "train.jsonl").read_text().splitlines()
+    perceived = [json.loads(b) for a, b in zip(before, after) if a != b]
+    assert 0.25 < len(perceived) / len(after) < 0.75
+    short = {NAME[o]: o for o in OBJECTS}
+    named = {
+        f"{a} {NAME[o]}" if not a.startswith("with ") else f"{NAME[o]} {a}": o
+        for o in ATTRIBUTES
+        for a in ATTRIBUTES[o]
+    }
+    verbs = {VERB_FORMS[v][0] for v in VERBS}
+    attributed, relations = 0, set()
+    for episode in perceived:
+        labels = {n["label"] for f in episode["frames"] for n in f["nodes"]}
+        assert labels <= set(short) | set(named), labels - set(short) - set(named)
+        attributed += len(labels & set(named))
+        edges = {e["label"] for f in episode["frames"] for e in f["edges"]}
+        assert not any("_" in label for label in edges)
+        relations |= edges - verbs
+        for qa in episode["qa"]:
+            for label in labels & set(named):  # "taking a cup" names the episode's "blue cup"
+                base = NAME[named[label]]
+                assert not re.search(rf"\b{base}\b", qa["answer"].replace(label, "")), (qa["answer"], label)
+    assert (
+        attributed > 0
+        and relations & {"in front of", "looking at"}
+        and verbs & {e["label"] for ep in perceived for f in ep["frames"] for e in f["edges"]}
+    )
+    assert not any(names_action(r, set()) for r in relations), relations
+    # the attribute words are none of the held-out words of the relabelled splits
+    held_out = {w for words in OBJECT_SYNONYMS.values() for o in words for w in o.split()}
+    held_out |= {w for o in NOVEL_OBJECTS for w in o.split()}
+    assert not held_out & {w for a in (a for v in ATTRIBUTES.values() for a in v) for w in a.split()}
+    with pytest.raises(ParamsError, match="sample.episode_perceived_share must be within"):
+        load_params(PROJECT / "params.yaml", overrides={"sample.episode_perceived_share": 1.5})

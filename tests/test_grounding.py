@@ -4,7 +4,7 @@ import pytest
 
 from dygenc.data.embeddings import Embedder
 from dygenc.data.graphs import Frame, Graph, action_edges, episode_labels, inflect_like, names_action
-from dygenc.grounding import Grounder, LabelAttention, object_slots
+from dygenc.grounding import Grounder, LabelAttention, names_plural, object_slots
 from dygenc.params import GroundingParams
 
 
@@ -199,9 +199,50 @@ def test_an_answer_training_gave_without_a_label_is_never_grounded(embedder):
     labels = [["book", "food"]] * 2
     plain = Grounder(embedder, params, RELATIONS)
     known = Grounder.for_model(
-        embedder, params, {"relation_labels": RELATIONS, "label_free_answers": ["before", "yes"], "object_contexts": {}}
+        embedder,
+        params,
+        {
+            "relation_labels": RELATIONS,
+            "label_free_answers": ["before", "yes"],
+            "object_contexts": {},
+            "answer_phrases": [],
+        },
     )
     assert all(m is not None for m in plain.match(["Before.", "The novel."], labels))
     before, novel = known.match(["Before.", "The novel."], labels)
     assert before is None and known.ground("Before.", before).grounded == "Before."
     assert novel.label == "book" and known.ground_object("The novel.", novel) == "The book."
+
+
+def test_a_grounded_verb_takes_its_training_particle_and_the_answer_keeps_its_article(embedder):
+    """A one-word action grounded in place of a generated verb takes the particle the training
+    answers give that form (*lay on* grounded to *sit* is *sat on*, *laying down* grounded to *put*
+    is *putting down*; *threw* to *drink* is *drank from*); the article or *some* the answer put
+    before its object stays when the object is replaced by the episode's label."""
+    frames = [
+        Frame("1", 0.0, Graph(("person", "sofa/couch", "food"), ((0, 1, "sit"), (0, 2, "put")))),
+        Frame("2", 1.0, Graph(("person", "cup/glass/bottle", "phone/camera"), ((0, 1, "drink"), (0, 2, "near")))),
+    ]
+    phrases = ["sat on", "putting down a", "put down", "drank from", "drinking from a", "took", "watching a"]
+    params = GroundingParams(True, 0.3, 0.0, True, True)
+    grounder = Grounder(embedder, params, RELATIONS, answer_phrases=phrases)
+    answers = [
+        "lay on sofa/couch",
+        "laying down a food",
+        "threw cup/glass/bottle",
+        "watching a phone",
+        "holding some food",
+    ]
+    matches = grounder.match(answers, [episode_labels(frames)] * len(answers))
+    grounded = [grounder.ground(a, m, frames).grounded for a, m in zip(answers, matches)]
+    assert grounded[:3] == ["sat on sofa/couch", "putting down a food", "drank from cup/glass/bottle"]
+    assert grounded[3] == "watching a phone/camera"  # "near" is a relation: the verb stays
+    assert grounded[4] == "putting down some food"
+    # an "a" before a plural label becomes "some"; any other determiner stays as generated
+    (grocery, clothing) = grounder.match(["taking a grocery", "taking some clothing"], [["groceries", "clothes"]] * 2)
+    assert grounder.ground_object("taking a grocery", grocery) == "taking some groceries"
+    assert grounder.ground_object("taking some clothing", clothing) == "taking some clothes"
+    assert names_plural("cup/glass/bottle") is False and names_plural("box with a lid") is False
+    # without the training phrases the generated particle goes, as it always did
+    bare = Grounder(embedder, params, RELATIONS)
+    assert bare.ground(answers[0], matches[0], frames).grounded == "sat sofa/couch"

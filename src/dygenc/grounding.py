@@ -36,6 +36,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from lemminflect import getAllLemmas
 
 from dygenc.data.batch import Batch, slot_labels
 from dygenc.data.embeddings import Embedder
@@ -45,6 +46,7 @@ from dygenc.params import GroundingParams
 
 MAX_SLOT_WORDS = 4  # the longest run of final words tried as the answer's object
 ARTICLES = frozenset({"the", "a", "an"})
+DETERMINERS = ARTICLES | {"some"}  # what an answer puts before its object ("taking some groceries")
 
 
 def object_slots(answer: str) -> list[tuple[str, str]]:
@@ -55,17 +57,39 @@ def object_slots(answer: str) -> list[tuple[str, str]]:
     return [(" ".join(words[:i]), " ".join(words[i:])) for i in range(max(0, len(words) - MAX_SLOT_WORDS), len(words))]
 
 
-def with_verb(answer: str, action: str, object_words: int = 0) -> str:
+def names_plural(label: str) -> bool:
+    """Whether a label's head noun is a regular plural (*groceries*, *hands*; not *clothes*, whose
+    only form it is): its last word before any *with ...*, of the last of its ``/`` alternatives."""
+    head = label.split(" with ")[0].split()[-1].split("/")[-1].lower() if label.strip() else ""
+    lemmas = getAllLemmas(head, "NOUN").get("NOUN", ())
+    return bool(lemmas) and head not in lemmas
+
+
+def verb_particles(phrases: Iterable[str]) -> dict[str, str]:
+    """Per verb form, the particle the training answers put after it (*drank* -> *from*, *putting* ->
+    *down*, *took* -> none), from ``answer_phrases`` (:func:`~dygenc.data.graphs.answer_phrases`, most
+    frequent first: the most frequent phrase of a form decides)."""
+    particles: dict[str, str] = {}
+    for phrase in phrases:
+        verb, *rest = phrase.lower().split()
+        particles.setdefault(verb, " ".join(w for w in rest if w not in DETERMINERS))
+    return particles
+
+
+def with_verb(answer: str, action: str, object_words: int = 0, particles: dict[str, str] | None = None) -> str:
     """``answer`` with its first word (a verb form) replaced by ``action`` in that form's inflection
     and capitalization; with ``object_words`` n, the words between the verb and the answer's last n
-    (its object) but the articles go (the generated particle: the action has its own)."""
+    (its object) but the articles go: the generated particle belongs to the generated verb. A
+    one-word action then takes the particle its form has in ``particles`` (:func:`verb_particles`:
+    *lay sofa* grounded to *sit* is *sat on sofa*); an action with a particle has its own."""
     words = answer.strip().rstrip(".!?,;: ").split()
     generated = words[0]
     verb = inflect_like(action, generated)
-    verb = verb[0].upper() + verb[1:] if generated[0].isupper() else verb
     middle = words[1 : len(words) - object_words]
     if object_words:
-        middle = [w for w in middle if w.lower() in ARTICLES]
+        particle = (particles or {}).get(verb, "") if len(action.split()) == 1 else ""
+        middle = particle.split() + [w for w in middle if w.lower() in DETERMINERS]
+    verb = verb[0].upper() + verb[1:] if generated[0].isupper() else verb
     end = "." if answer.rstrip().endswith(".") else ""
     return " ".join([verb, *middle, *words[len(words) - object_words :]]) + end
 
@@ -172,21 +196,31 @@ class Grounder:
         relations: Iterable[str],
         label_free_answers: Iterable[str] = (),
         training_labels: Iterable[str] = (),
+        answer_phrases: Iterable[str] = (),
     ) -> None:
         """``relations``: the model's training relations (``relation_labels`` of its config), never
         taken for an action; ``label_free_answers``: the training answers that name no label
         (normalized), which are never grounded; ``training_labels``: the node labels of its
-        training episodes (``grounding.absent_labels``)."""
+        training episodes (``grounding.absent_labels``); ``answer_phrases``: what its training answers put
+        before a label (the particle a grounded verb takes, :func:`verb_particles`)."""
         self.embedder = embedder
         self.params = params
         self.relations = frozenset(relations)
         self.label_free = frozenset(label_free_answers)
         self.training_labels = tuple(training_labels)
+        self.particles = verb_particles(answer_phrases)
 
     @classmethod
     def for_model(cls, embedder: Embedder, params: GroundingParams, config: dict) -> Grounder:
         """The grounder of a saved model, with what its config records of its training answers."""
-        return cls(embedder, params, config["relation_labels"], config["label_free_answers"], config["object_contexts"])
+        return cls(
+            embedder,
+            params,
+            config["relation_labels"],
+            config["label_free_answers"],
+            config["object_contexts"],
+            config["answer_phrases"],
+        )
 
     def match(
         self,
@@ -224,19 +258,27 @@ class Grounder:
             chosen = float(sims[best_run, best_label])
             trained = named_label(answer, self.training_labels) if self.params.absent_labels else None
             absent = trained is not None and (questions is None or named_label(questions[i], [trained]) is None)
-            out.append(Match(candidates[best_label], chosen, False, runs[best_run][0], float(sims.max()), absent))
+            before, run = runs[best_run]
+            article, *rest = run.split()
+            if rest and article.lower() in DETERMINERS:  # "watching a phone": the label replaces "phone"
+                before = f"{before} {article}".strip()
+            out.append(Match(candidates[best_label], chosen, False, before, float(sims.max()), absent))
         return out
 
     def ground_object(self, answer: str, match: Match | None) -> str:
         """The answer with its object replaced by the matched label where the match is close enough,
         or names a training label absent from the episode (``grounding.absent_labels``; whether
-        grounding is on is the caller's choice); else the answer as generated."""
+        grounding is on is the caller's choice), an *a* before it *some* where the label is plural;
+        else the answer as generated."""
         if match is None or match.exact:
             return answer
         if match.closest < self.params.min_similarity and not match.absent:
             return answer
         end = "." if answer.rstrip().endswith(".") else ""
-        return f"{match.before} {match.label}".strip() + end
+        before = match.before.split()
+        if before and before[-1].lower() in {"a", "an"} and names_plural(match.label):  # "taking a grocery"
+            before[-1] = "some"
+        return " ".join([*before, match.label]) + end
 
     def ground_action(
         self, answer: str, label: str, frames: Sequence[Frame], attention: LabelAttention | None = None
@@ -260,7 +302,7 @@ class Grounder:
             return None
         weights = attention.frames.get(label, {}) if attention is not None else {}
         frame, action = max(candidates, key=lambda c: (weights.get(c[0], 0.0), c[0]))
-        return ActionMatch(action, frame, with_verb(answer, action, n))
+        return ActionMatch(action, frame, with_verb(answer, action, n, self.particles))
 
     def ground(
         self,

@@ -43,6 +43,7 @@ class SampleParams:
     episode_train_questions: int
     episode_test_questions: int
     episode_short_share: float
+    episode_perceived_share: float
 
 
 @dataclass
@@ -267,10 +268,9 @@ class Params:
                     f"model.sequence_encoder=true needs the graph encoder, but model.variant={m.variant!r} "
                     "has none: set model.sequence_encoder to false or model.variant to 'dygenc'"
                 )
-        if not 0.0 <= self.sample.episode_short_share <= 1.0:
-            raise ParamsError(
-                f"sample.episode_short_share must be within [0, 1], got {self.sample.episode_short_share}"
-            )
+        for key in ("episode_short_share", "episode_perceived_share"):
+            if not 0.0 <= getattr(self.sample, key) <= 1.0:
+                raise ParamsError(f"sample.{key} must be within [0, 1], got {getattr(self.sample, key)}")
         if m.num_query_tokens < 1:
             raise ParamsError(f"model.num_query_tokens must be at least 1, got {m.num_query_tokens}")
         if m.gnn.question_prize and m.gnn.pooling != "question":

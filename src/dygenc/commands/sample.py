@@ -83,6 +83,6 @@ def main(args: argparse.Namespace, params: Params) -> None:
             from dygenc.sample.episodes import write_episode_sample
 
             out = args.dir / "episodes"
-            per_video, short = cfg.agqa_questions_per_video, cfg.episode_short_share
-            report(write_episode_sample(out, cfg.seed, episodes, per_video, taken, short), out)
+            shares = cfg.episode_short_share, cfg.episode_perceived_share
+            report(write_episode_sample(out, cfg.seed, episodes, cfg.agqa_questions_per_video, taken, *shares), out)
     report(written, args.dir)

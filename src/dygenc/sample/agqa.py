@@ -414,18 +414,18 @@ TEMPLATES = (
     Template("obj_act_what", ("obj-act",), "object", "query", False, 2, 0.03),
     Template("obj_act_choose", ("obj-act",), "object", "choose", False, 3, 0.04),
     Template("obj_act_time", ("obj-act", "sequencing"), "object", "query", False, 4, 0.06),
-    Template("act_what_time", ("action-recognition", "sequencing"), "action", "query", False, 4, 0.08),
-    Template("act_first_last", ("action-recognition", "superlative"), "action", "query", False, 3, 0.06),
+    Template("act_what_time", ("action-recognition", "sequencing"), "action", "query", False, 4, 0.10),
+    Template("act_first_last", ("action-recognition", "superlative"), "action", "query", False, 3, 0.08),
     Template("act_longer_choose", ("duration-comparison",), "action", "compare", False, 5, 0.04),
     Template("act_longer_verify", ("duration-comparison",), "action", "compare", True, 5, 0.04),
     Template("rel_what_time", ("rel-act", "sequencing"), "relation", "query", False, 4, 0.05),
-    Template("rel_while_verify", ("rel-act", "exists"), "relation", "verify", True, 3, 0.04),
+    Template("rel_while_verify", ("rel-act", "exists"), "relation", "verify", True, 3, 0.05),
     # the order of two actions, an action first / last, and which of an object's actions it was
     Template("act_order_choose", ("action-recognition", "sequencing"), "action", "compare", True, 4, 0.08),
     Template("act_first_verify", ("action-recognition", "superlative"), "action", "verify", True, 3, 0.05),
     Template("act_or_choose", ("action-recognition",), "action", "choose", False, 3, 0.05),
     # whether an action on an object in view was done: a "no" often another verb on an object acted on
-    Template("act_exists", ("action-recognition", "exists"), "action", "verify", True, 2, 0.06),
+    Template("act_exists", ("action-recognition", "exists"), "action", "verify", True, 2, 0.10),
 )
 _TEMPLATE = {t.name: t for t in TEMPLATES}
 

@@ -16,6 +16,12 @@ written, as a robot's perception writes them and :mod:`dygenc.data.episodes` rea
   ``sg_grounding`` names (each answer is computed over the frames its question's words name), and
   an answer names objects by the episode's labels (*"taking a cup/glass/bottle"*).
 
+A share of the episodes is written as a perception model words a scene (:func:`perceived_wording`):
+objects by their short names, some with an attribute (*blue cup*, *box with a lid*, the world's
+``ATTRIBUTES``), relations in plain words (*in front of*, *next to*, *on top of*) and actions as
+verb phrases with their particle (*put down*, *turn on*); answers name the episode's own labels
+(*"taking a blue cup"*). The questions keep their words (*the cup*), as a person asks.
+
 Written into the output folder (replaced atomically): ``{split}.jsonl`` for ``train`` and
 ``test``, one episode per line, each question with its ``type`` (binary / open) and AGQA's
 ``categories``. Each video draws from its own random stream.
@@ -26,27 +32,83 @@ from __future__ import annotations
 import json
 import random
 import re
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 from dygenc.data.agqa import parse_question
 from dygenc.io import atomic_dir
 from dygenc.sample.agqa import NAME, NOT_CONTACT, Video, in_contact, questioned_videos
 from dygenc.sample.phrasing import reword
-from dygenc.sample.world import SUPPORT
+from dygenc.sample.world import ATTRIBUTES, SUPPORT, VERB_FORMS
 
 SPLITS = ("train", "test")
 WRITTEN_ATTENTION = ("looking_at",)  # the attention relations written; the others are absences
 # AGQA's short names of the objects whose labels are longer ("cup" -> "cup/glass/bottle")
 _LABEL_OF = {short: label for label, short in NAME.items() if short != label}
-_SHORT_NAME = re.compile(r"\b(" + "|".join(sorted(map(re.escape, _LABEL_OF), key=len, reverse=True)) + r")\b")
+# perception's words for the relations the episodes hold (the others lose their "_"): never a
+# verb's base form, which would read as an action
+PERCEIVED_RELATIONS = {
+    "on_the_side_of": ("next to", "beside"),
+    "beneath": ("below", "underneath"),
+    "on": ("on", "on top of"),
+    "have_it_on_the_back": ("carrying on the back",),
+}
+ATTRIBUTE_SHARE = 0.6  # of a perceived episode's objects, those named with an attribute
+
+
+@dataclass(frozen=True)
+class Wording:
+    """How an episode words its graphs: object -> node label, relation or verb -> edge label, and
+    AGQA's short name -> the label an answer names it by."""
+
+    objects: dict[str, str]
+    edges: dict[str, str]
+    answers: dict[str, str]
+
+    def edge(self, name: str) -> str:
+        return self.edges.get(name, name)
+
+    @cached_property
+    def _short_names(self) -> re.Pattern:
+        return re.compile(r"\b(" + "|".join(sorted(map(re.escape, self.answers), key=len, reverse=True)) + r")\b")
+
+    def answer(self, text: str) -> str:
+        """An answer with every object named by the episode's label: "taking a cup" -> "taking a
+        cup/glass/bottle" (the world's labels), "taking a blue cup" (a perceived episode's)."""
+        return self._short_names.sub(lambda m: self.answers[m.group(1)], text) if self.answers else text
+
+
+WORLD_WORDING = Wording({}, {}, _LABEL_OF)
+
+
+def perceived_wording(video: Video, rng: random.Random) -> Wording:
+    """A wording as perception writes a scene, drawn once per episode: each object by its short
+    name, with an attribute for an ``ATTRIBUTE_SHARE`` of those that have some; each relation in
+    one of its plain wordings; each verb in its base form with its particle."""
+    objects = {}
+    for obj in sorted({obj for relations in video.relations for obj in relations}):
+        name = NAME[obj]
+        if obj in ATTRIBUTES and rng.random() < ATTRIBUTE_SHARE:
+            attribute = rng.choice(ATTRIBUTES[obj])
+            name = f"{name} {attribute}" if attribute.startswith("with ") else f"{attribute} {name}"
+        objects[obj] = name
+    edges = {verb: forms[0] for verb, forms in VERB_FORMS.items()}
+    relations = {
+        name for relations in video.relations for kinds in relations.values() for k in kinds.values() for name in k
+    }
+    for relation in sorted(relations | set(SUPPORT)):
+        if relation not in edges:
+            edges[relation] = rng.choice(PERCEIVED_RELATIONS.get(relation, (relation.replace("_", " "),)))
+    return Wording(objects, edges, {NAME[obj]: label for obj, label in objects.items()})
 
 
 def labelled(answer: str) -> str:
-    """An answer with every object named by its label: "taking a cup" -> "taking a cup/glass/bottle"."""
-    return _SHORT_NAME.sub(lambda m: _LABEL_OF[m.group(1)], answer)
+    """An answer with every object named by its world label: "taking a cup" -> "taking a cup/glass/bottle"."""
+    return WORLD_WORDING.answer(answer)
 
 
-def frames(video: Video, support: dict[str, tuple[str, str]]) -> list[dict]:
+def frames(video: Video, support: dict[str, tuple[str, str]], wording: Wording = WORLD_WORDING) -> list[dict]:
     """The episode's frames: ``support`` maps a portable thing to (relation, the fixture it rests on)."""
     out = []
     for frame_id, secs, relations in zip(video.frame_ids, video.secs, video.relations):
@@ -59,48 +121,54 @@ def frames(video: Video, support: dict[str, tuple[str, str]]) -> list[dict]:
                 *(name for name in kinds["contact"] if name not in NOT_CONTACT),
                 *kinds["verb"],
             ]
-            edges += [{"source": "p", "target": ids[obj], "label": name} for name in names]
+            edges += [{"source": "p", "target": ids[obj], "label": wording.edge(name)} for name in names]
         for item, (relation, base) in support.items():
             if item in relations and base in relations and not in_contact(relations[item]):
-                edges.append({"source": ids[item], "target": ids[base], "label": relation})
+                edges.append({"source": ids[item], "target": ids[base], "label": wording.edge(relation)})
         out.append(
             {
                 "frame_id": frame_id,
                 "t": secs,
-                "nodes": [{"id": i, "label": obj} for obj, i in ids.items()],
+                "nodes": [{"id": i, "label": wording.objects.get(obj, obj)} for obj, i in ids.items()],
                 "edges": edges,
             }
         )
     return out
 
 
-def question_item(question_id: str, record: dict, wording: random.Random) -> dict:
-    """One ``qa`` item from an AGQA question record: in trained wordings, its answer labelled, its
-    categories as the AGQA reader makes them."""
+def question_item(question_id: str, record: dict, wording: random.Random, labels: Wording) -> dict:
+    """One ``qa`` item from an AGQA question record: in trained wordings, its answer naming the
+    episode's ``labels``, its categories as the AGQA reader makes them."""
     question, _, _ = parse_question(question_id, record, f"episode question {question_id}")
     return {
         "question_id": question_id,
         "question": reword(record["question"], wording),
-        "answer": labelled(record["answer"]),
+        "answer": labels.answer(record["answer"]),
         "type": record["ans_type"],
         "categories": question.categories,
     }
 
 
-def episodes(split: str, questions: int, per_video: int, seed: int, taken: set[str], short_share: float):
+def episodes(
+    split: str, questions: int, per_video: int, seed: int, taken: set[str], short_share: float, perceived_share: float
+):
     """The split's episode records, one per video of ``per_video`` questions (the last ones fewer),
-    a ``short_share`` of them short (:func:`dygenc.sample.agqa.make_video`)."""
+    a ``short_share`` of them short (:func:`dygenc.sample.agqa.make_video`), a ``perceived_share``
+    worded as perception words them (:func:`perceived_wording`, drawn from a stream of its own)."""
     video_ids = random.Random(f"{seed}/episodes/{split}/video-ids")
     written = 0
     videos = questioned_videos(split, questions, seed, video_ids, taken, per_video, "episodes/", short_share)
-    for video, records, rng in videos:
+    for index, (video, records, rng) in enumerate(videos):
         support = {item: (rng.choice(SUPPORT), station[0]) for station in video.stations for item in station[1:]}
+        perception = random.Random(f"{seed}/episodes/{split}/perceived/{index}")
+        perceived = perception.random() < perceived_share
+        labels = perceived_wording(video, perception) if perceived else WORLD_WORDING
         qa = []
         for record in records:
             wording = random.Random(f"{seed}/episodes/{split}/wording/{written}")
-            qa.append(question_item(f"episodes_{split}{written:07d}", record, wording))
+            qa.append(question_item(f"episodes_{split}{written:07d}", record, wording, labels))
             written += 1
-        yield {"episode_id": video.video_id, "frames": frames(video, support), "qa": qa}
+        yield {"episode_id": video.video_id, "frames": frames(video, support, labels), "qa": qa}
 
 
 def write_episode_sample(
@@ -110,10 +178,12 @@ def write_episode_sample(
     per_video: int,
     taken: set[str] | None = None,
     short_share: float = 0.0,
+    perceived_share: float = 0.0,
 ) -> dict[str, int]:
     """Writes ``{split}.jsonl`` into ``out`` (replaced atomically) for ``split_sizes`` (``train`` /
     ``test`` -> questions); ``taken``: video ids other datasets of the sample use, never drawn; a
-    ``short_share`` of the episodes short. Returns the questions written per split."""
+    ``short_share`` of the episodes short, a ``perceived_share`` in perception's wording. Returns
+    the questions written per split."""
     unknown = set(split_sizes) - set(SPLITS)
     if unknown:
         raise ValueError(f"the episode sample has the splits {', '.join(SPLITS)}, not {', '.join(sorted(unknown))}")
@@ -123,7 +193,7 @@ def write_episode_sample(
         for split, n in split_sizes.items():
             with open(tmp / f"{split}.jsonl", "w", encoding="utf-8") as handle:
                 written[split] = 0
-                for episode in episodes(split, n, per_video, seed, taken, short_share):
+                for episode in episodes(split, n, per_video, seed, taken, short_share, perceived_share):
                     handle.write(json.dumps(episode) + "\n")
                     written[split] += len(episode["qa"])
     return written

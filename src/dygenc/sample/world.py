@@ -198,6 +198,46 @@ CONTACT = {
 SPATIAL = ("in_front_of", "near", "on_the_side_of")
 SUPPORT = ("on", "beneath", "on_the_side_of", "above")
 
+# What a perception model adds to an object's name (*blue cup*, *box with a lid*): a word before it,
+# or a phrase after it that starts with "with"; none starts with a vowel, so "a" stays the article
+COLOURS = ("red", "blue", "green", "white", "black", "grey", "yellow", "brown")
+ATTRIBUTES = {
+    "broom": ("wooden", "red", "green"),
+    "picture": ("framed", "small", "large"),
+    "closet/cabinet": ("wooden", "white", "tall"),
+    "blanket": (*COLOURS, "woollen", "striped"),
+    "window": ("large", "small", "round"),
+    "table": ("wooden", "round", "small", "white"),
+    "paper/notebook": ("white", "yellow", "lined"),
+    "refrigerator": ("white", "silver", "tall"),
+    "pillow": (*COLOURS, "striped"),
+    "cup/glass/bottle": (*COLOURS, "plastic", "ceramic", "with a lid"),
+    "shelf": ("wooden", "metal", "white"),
+    "shoe": (*COLOURS, "leather"),
+    "medicine": ("white", "small"),
+    "phone/camera": ("black", "white", "silver"),
+    "box": ("cardboard", "wooden", "with a lid"),
+    "sandwich": ("cheese", "ham"),
+    "book": (*COLOURS, "thick", "small"),
+    "bed": ("double", "single", "wooden"),
+    "clothes": ("dirty", "clean", "folded"),
+    "mirror": ("round", "large", "small"),
+    "sofa/couch": (*COLOURS, "leather"),
+    "floor": ("wooden", "tiled"),
+    "bag": (*COLOURS, "leather", "plastic", "canvas"),
+    "dish": ("white", "ceramic", "dirty", "clean"),
+    "laptop": ("silver", "black", "grey"),
+    "door": ("wooden", "white", "front"),
+    "towel": (*COLOURS, "striped"),
+    "food": ("fresh", "leftover"),
+    "chair": ("wooden", "plastic", "folding"),
+    "doorknob": ("metal", "brass", "round"),
+    "doorway": ("wide", "narrow"),
+    "light": ("ceiling", "bright", "small"),
+    "vacuum": ("red", "grey", "cordless"),
+    "television": ("black", "large", "small"),
+}
+
 
 @dataclass(frozen=True)
 class Action:
