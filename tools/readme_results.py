@@ -31,7 +31,7 @@ FIGURES = {
     "agqa_open": "AGQA-format open questions (an object, an action, a relation)",
     "agqa_shuf": "AGQA-format binary questions with another episode's graphs (chance 0.5)",
     "agqa_comp": "AGQA-format questions about relation-object pairs no training question names (`novel_comp`)",
-    "episodes": "AGQA's question families over episodes in the robot's format, STAR's labels (`test_episodes`)",
+    "episodes": "AGQA's question families over episodes in the robot's format, some worded as perception words them (`test_episodes`)",
     "reworded": "the AGQA-format test questions in wordings no training question has (`test_novel_phrasing`)",
 }
 TIMES = {"train_s": "stage-2 training time", "eval_s": "evaluation time, every split"}
