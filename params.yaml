@@ -127,6 +127,7 @@ runtime:                        # how and where the model stages run (align, tra
   max_graphs: 256               # the longest graph sequence accepted; a longer one is refused, naming it
   attn_implementation: auto     # auto: eager on a CPU, sdpa on a GPU and for graphs as text
   gradient_checkpointing: false # train: the LLM recomputes its activations in backward (less memory, more compute)
+  deterministic: warn           # align, train: PyTorch's deterministic kernels, so a run repeats bit for bit (warn: a warning where an op has none; true: an error there; false: the fastest kernels)
 
 grounding:                      # answering: the answer mapped onto its episode's own graph
   enabled: true                 # an answer naming no label of its episode takes the nearest one (false: as generated, the paper)

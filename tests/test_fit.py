@@ -189,15 +189,6 @@ def test_early_stopping_fires_and_the_export_is_the_best_checkpoint(params, prep
     assert all(torch.equal(exported[k], best["state_dict"][k]) for k in exported)
 
 
-def bit_for_bit(params):
-    """``params`` with attention pooling: reruns with question pooling (the default) agree to ~1e-5 on
-    the CPU, not bit for bit (its cause not yet found)."""
-    import dataclasses
-
-    gnn = dataclasses.replace(params.model.gnn, pooling="attention", question_prize=False)
-    return dataclasses.replace(params, model=dataclasses.replace(params.model, gnn=gnn))
-
-
 def assert_same_weights(first, second):
     """Stage 1's and stage 2's weights in two run folders are equal bit for bit."""
     from safetensors.torch import load_file
@@ -208,7 +199,9 @@ def assert_same_weights(first, second):
 
 
 def test_the_same_settings_give_the_same_weights_and_metrics(params, prepared, tmp_path):
-    params = bit_for_bit(params)
+    """Two runs repeat bit for bit: runtime.deterministic picks PyTorch's deterministic kernels
+    (the default backward of the question pooling's gather accumulates with atomics)."""
+    assert params.runtime.deterministic == "warn"
     runs = []
     for name in ("first", "second"):
         folder = tmp_path / name
@@ -234,7 +227,6 @@ def test_no_test_string_reaches_the_trained_weights(params, prepared, tmp_path):
     shutil.rmtree(poisoned["shards"] / "test")
     shutil.copytree(prepared["shards"] / "test_novel_objects", poisoned["shards"] / "test")
     embed_stage.run(poisoned["shards"], poisoned["embeddings"], params.embed, log=lambda _: None)
-    params = bit_for_bit(params)
     folders = []
     for name, data in (("clean", prepared), ("poisoned", poisoned)):
         folder = tmp_path / name

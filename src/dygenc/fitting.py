@@ -74,7 +74,11 @@ def make_trainer(
     limit_train_batches: float = 1.0,
 ) -> L.Trainer:
     """A Lightning trainer on ``runtime``'s accelerator, devices, nodes, strategy and precision
-    (``precision`` overrides the latter), without logger yet (see the module's docstring)."""
+    (``precision`` overrides the latter), without logger yet (see the module's docstring).
+
+    ``runtime.deterministic`` picks PyTorch's deterministic kernels: on a CPU the default kernel of
+    ``x[index]``'s backward (``index_put_`` accumulating) adds with atomics, in an order that changes
+    with the threads' timing, so two runs of a stage would otherwise drift apart."""
     return L.Trainer(
         max_epochs=epochs,
         accelerator=runtime.accelerator,
@@ -82,6 +86,7 @@ def make_trainer(
         num_nodes=runtime.num_nodes,
         strategy=runtime.strategy,
         precision=resolve_precision(precision or runtime.precision),
+        deterministic=runtime.deterministic,
         accumulate_grad_batches=accumulate,
         gradient_clip_val=clip,
         logger=False,

@@ -125,6 +125,7 @@ class RuntimeParams:
     max_graphs: int
     attn_implementation: str
     gradient_checkpointing: bool
+    deterministic: bool | str
 
     CHOICES: ClassVar[dict[str, str]] = {
         "precision": "dygenc.precision:PRECISIONS",
@@ -268,6 +269,8 @@ class Params:
                     f"model.sequence_encoder=true needs the graph encoder, but model.variant={m.variant!r} "
                     "has none: set model.sequence_encoder to false or model.variant to 'dygenc'"
                 )
+        if self.runtime.deterministic not in (True, False, "warn"):
+            raise ParamsError(f"runtime.deterministic must be true, false or warn, got {self.runtime.deterministic!r}")
         for key in ("episode_short_share", "episode_perceived_share"):
             if not 0.0 <= getattr(self.sample, key) <= 1.0:
                 raise ParamsError(f"sample.{key} must be within [0, 1], got {getattr(self.sample, key)}")

@@ -17,6 +17,7 @@ runtime:
   attn_implementation: sdpa               # FlashAttention kernels on Ampere and later (flash_attention_2 needs flash-attn)
   gradient_checkpointing: false           # true for the full-text baseline or a card with little memory
   num_workers: 4
+  deterministic: false                    # CUDA's scatter-add, which the graph layers use, has no deterministic kernel
 train:
   batch_size: 32                          # the paper's
   micro_batch_size: 32                    # 16 where a card runs out of memory
