@@ -31,6 +31,8 @@ from pathlib import Path
 import yaml
 from bench_data import machine_facts
 
+from dygenc.io import write_json
+
 SPLITS = ("test", "test_agqa", "test_episodes", "test_novel_rooms")
 FIGURES = ("accuracy", "multiple_choice_accuracy")
 
@@ -140,11 +142,8 @@ def main() -> None:
         "seconds": seconds,
         "spread": table,
     }
-    out = Path(args.out)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    tmp.replace(out)
-    print(f"written to {out}")
+    write_json(args.out, result)
+    print(f"written to {args.out}")
 
 
 if __name__ == "__main__":
