@@ -94,6 +94,7 @@ stages:
       - runtime.strategy
       - runtime.num_workers
       - runtime.max_graphs
+      - runtime.deterministic
       - mlflow.tracking_uri
       - mlflow.experiment
     outs:
