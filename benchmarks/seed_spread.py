@@ -12,7 +12,7 @@ Each run logs to its own MLflow store under the work folder (`--work`), never th
 registry; a seed whose model is already there is evaluated without training it again (remove its
 folder to retrain). The
 figures are printed and written as JSON to `--out`. A seed takes as long as the demo's stage 2 and
-its evaluation of the chosen splits (about 50 minutes on 2 cores); run from the repository root:
+its evaluation of the chosen splits (14 to 50 minutes on 2 cores, by the machine); run from the repository root:
 
     .venv/bin/python benchmarks/seed_spread.py [--seeds 0 1 2] [--reuse-demo] [--work /tmp/seed-spread]
 """
