@@ -12,7 +12,7 @@ from dygenc.errors import DataError, ParamsError
 from dygenc.evaluation.metrics import accuracy_by_type
 from dygenc.params import load_params
 from dygenc.sample.agqa import AG_CONTACT, NAME, NOT_CONTACT
-from dygenc.sample.episodes import labelled, write_episode_sample
+from dygenc.sample.episodes import WORLD_WORDING, write_episode_sample
 from dygenc.sample.star import NOVEL_OBJECTS, OBJECT_SYNONYMS
 from dygenc.sample.world import ATTRIBUTES, OBJECTS, RELATIONSHIPS, SUPPORT, VERB_FORMS, VERBS
 
@@ -63,6 +63,7 @@ def test_answers_name_objects_by_their_labels(sample):
     answers = [q["answer"] for eps in records.values() for e in eps for q in e["qa"]]
     shorts = {short for label, short in NAME.items() if short != label}
     assert not any(word in shorts for a in answers for word in a.replace(",", " ").split())
+    labelled = WORLD_WORDING.answer
     assert labelled("taking a cup") == "taking a cup/glass/bottle" and labelled("cupboard") == "cupboard"
     binary = [
         a for eps in records.values() for e in eps for q in e["qa"] if q["type"] == "binary" for a in [q["answer"]]

@@ -103,13 +103,8 @@ def perceived_wording(video: Video, rng: random.Random) -> Wording:
     return Wording(objects, edges, {NAME[obj]: label for obj, label in objects.items()})
 
 
-def labelled(answer: str) -> str:
-    """An answer with every object named by its world label: "taking a cup" -> "taking a cup/glass/bottle"."""
-    return WORLD_WORDING.answer(answer)
-
-
-def frames(video: Video, support: dict[str, tuple[str, str]], wording: Wording = WORLD_WORDING) -> list[dict]:
-    """The episode's frames: ``support`` maps a portable thing to (relation, the fixture it rests on)."""
+def frames(video: Video, support: dict[str, tuple[str, str]], wording: Wording) -> list[dict]:
+    """The episode's frames in ``wording``: ``support`` maps a portable thing to (relation, the fixture it rests on)."""
     out = []
     for frame_id, secs, relations in zip(video.frame_ids, video.secs, video.relations):
         ids = {"person": "p"} | {obj: f"o{i}" for i, obj in enumerate(relations, 1)}
