@@ -12,19 +12,17 @@ from dygenc.data.graphs import normalize_answer
 from dygenc.data.shards import iter_episodes
 from dygenc.sample.agqa import (
     AG_CONTACT,
-    GERUND,
     NOVEL_PHRASING,
     PLURAL,
     REL_FORMS,
-    VERB_FORMS,
     VideoQuestions,
-    it_phrase,
     make_video,
     split_videos,
     write_agqa_sample,
 )
 from dygenc.sample.phrasing import held_out_forms, trained_forms
 from dygenc.sample.star import NOVEL_OBJECTS, NOVEL_VERB_FORMS, OBJECT_SYNONYMS, VERB_SYNONYMS
+from dygenc.sample.world import GERUND, HOUSEHOLD, VERB_FORMS
 
 FIELDS = [
     "question",
@@ -209,7 +207,7 @@ def _alternatives(words) -> str:
     return "|".join(re.escape(w) for w in sorted(words, key=len, reverse=True))
 
 
-VERB_OF_IT = {it_phrase(verb): verb for verb in VERB_FORMS}
+VERB_OF_IT = {HOUSEHOLD.it_phrase(verb): verb for verb in VERB_FORMS}
 R, P, V = _alternatives(BASES), _alternatives(PARTICIPLES), _alternatives(VERB_OF_BASE)
 IT = _alternatives(VERB_OF_IT)
 A = rf"(?:{_alternatives(VERB_OF_GERUND)}) the \w+"

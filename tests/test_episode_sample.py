@@ -11,7 +11,7 @@ from dygenc.data.graphs import DropCounts, names_action
 from dygenc.errors import DataError, ParamsError
 from dygenc.evaluation.metrics import accuracy_by_type
 from dygenc.params import load_params
-from dygenc.sample.agqa import AG_CONTACT, NAME, NOT_CONTACT
+from dygenc.sample.agqa import AG_CONTACT, HOUSEHOLD_CLASSES, NOT_CONTACT
 from dygenc.sample.episodes import WORLD_WORDING, write_episode_sample
 from dygenc.sample.star import NOVEL_OBJECTS, OBJECT_SYNONYMS
 from dygenc.sample.world import ATTRIBUTES, OBJECTS, RELATIONSHIPS, SUPPORT, VERB_FORMS, VERBS
@@ -61,7 +61,7 @@ def test_graphs_carry_the_worlds_labels_and_positive_relations_only(sample):
 def test_answers_name_objects_by_their_labels(sample):
     _, _, records, _ = sample
     answers = [q["answer"] for eps in records.values() for e in eps for q in e["qa"]]
-    shorts = {short for label, short in NAME.items() if short != label}
+    shorts = {short for label, short in HOUSEHOLD_CLASSES.name.items() if short != label}
     assert not any(word in shorts for a in answers for word in a.replace(",", " ").split())
     labelled = WORLD_WORDING.answer
     assert labelled("taking a cup") == "taking a cup/glass/bottle" and labelled("cupboard") == "cupboard"
@@ -114,9 +114,9 @@ def test_a_share_of_episodes_is_worded_as_perception_words_a_scene(tmp_path):
     after = (tmp_path / "mixed" / "train.jsonl").read_text().splitlines()
     perceived = [json.loads(b) for a, b in zip(before, after) if a != b]
     assert 0.25 < len(perceived) / len(after) < 0.75
-    short = {NAME[o]: o for o in OBJECTS}
+    short = {HOUSEHOLD_CLASSES.name[o]: o for o in OBJECTS}
     named = {
-        f"{a} {NAME[o]}" if not a.startswith("with ") else f"{NAME[o]} {a}": o
+        f"{a} {HOUSEHOLD_CLASSES.name[o]}" if not a.startswith("with ") else f"{HOUSEHOLD_CLASSES.name[o]} {a}": o
         for o in ATTRIBUTES
         for a in ATTRIBUTES[o]
     }
@@ -131,7 +131,7 @@ def test_a_share_of_episodes_is_worded_as_perception_words_a_scene(tmp_path):
         relations |= edges - verbs
         for qa in episode["qa"]:
             for label in labels & set(named):  # "taking a cup" names the episode's "blue cup"
-                base = NAME[named[label]]
+                base = HOUSEHOLD_CLASSES.name[named[label]]
                 assert not re.search(rf"\b{base}\b", qa["answer"].replace(label, "")), (qa["answer"], label)
     assert (
         attributed > 0

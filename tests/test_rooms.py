@@ -20,7 +20,7 @@ from dygenc.sample.world import OBJECTS, VERB_FORMS
 
 SRC = Path(rooms.__file__).resolve().parents[1]
 ROOM_OBJECTS = {o for fixtures, portable in rooms.ROOMS.values() for o in fixtures + portable}
-ROOM_VERB_FORMS = {form for forms, _ in rooms.ROOM_VERBS.values() for form in forms[:3]} | set(rooms.ROOM_VERBS)
+ROOM_VERB_FORMS = {form for forms, _, _ in rooms.ROOM_VERBS.values() for form in forms[:3]} | set(rooms.ROOM_VERBS)
 
 
 def string_constants(path: Path) -> set[str]:

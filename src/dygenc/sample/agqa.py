@@ -52,24 +52,20 @@ import random
 import sys
 import threading
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import IO, Any
 
 from dygenc.io import atomic_dir
 from dygenc.sample.phrasing import reword
 from dygenc.sample.world import (
-    ACTIONS,
-    CONTACT,
-    GERUND,
-    OBJECT_VERBS,
+    HOUSEHOLD,
     OBJECTS,
-    VERB_FORMS,
-    VERB_OBJECTS,
-    VERBS,
     Action,
     Scene,
+    World,
     make_scene,
     new_video_id,
     simulate,
@@ -102,10 +98,6 @@ AG_CONTACT = (
 )
 STATION_SPATIAL = ("in_front_of", "on_the_side_of", "behind")  # where the person stands at a station
 RELATION_ID = {name: f"r{i + 1}" for i, name in enumerate(ATTENTION + AG_SPATIAL + AG_CONTACT)}
-OBJECT_ID = {name: f"o{i + 1}" for i, name in enumerate(OBJECTS)}  # OBJECTS[0] is the person: o1
-VERB_ID = {verb: f"v{i:03d}" for i, verb in enumerate(VERBS)}
-ACTION_ID = {action: f"c{i:03d}" for i, action in enumerate(ACTIONS)}
-NAME = {obj: obj.split("/")[0] for obj in OBJECTS}  # AGQA's short English: "cup/glass/bottle" -> "cup"
 PLURAL = {"clothes", "groceries", "hands"}
 # relations questions ask about: (base form, participle); "contact" is any contact but not_contacting
 REL_FORMS = {
@@ -123,8 +115,6 @@ REL_FORMS = {
 }
 _RELATION_OF = {participle: relation for relation, (_, participle) in REL_FORMS.items()}
 NOT_CONTACT = ("not_contacting", "other_relationship")
-# verbs worded as a relation ("Did they hold a cup?" asks the holding relation): no action question asks them
-RELATION_VERBS = {verb for verb, forms in VERB_FORMS.items() if forms[0] in {base for base, _ in REL_FORMS.values()}}
 NOVEL_COMPOSITIONS = {("holding", "dish"), ("touching", "box"), ("sitting_on", "bed"), ("looking_at", "laptop")}
 MIN_LONGER = 1.5  # duration questions compare actions whose lengths differ at least this much
 
@@ -134,50 +124,90 @@ def in_contact(kinds: dict[str, list[str]]) -> bool:
     return any(name not in NOT_CONTACT for name in kinds["contact"])
 
 
-def contact_of(verb: str) -> str:
-    """The contact relation a verb shows in Action Genome's classes (watching touches nothing)."""
-    relation = CONTACT[verb]
-    return relation if relation in AG_CONTACT else "not_contacting"
-
-
-def _plausible() -> dict[str, tuple[str, ...]]:
-    """Objects a relation can hold with in this world: the distractors of negative questions."""
-    things = tuple(o for o in OBJECTS if o != "person")
-    out = {
-        "looking_at": things,
-        "contact": tuple(sorted({a.obj for a in ACTIONS if contact_of(a.verb) not in NOT_CONTACT})),
-    }
-    for relation in REL_FORMS:
-        if relation not in out:
-            out[relation] = tuple(sorted({a.obj for a in ACTIONS if contact_of(a.verb) == relation}))
-    out["standing_on"] = tuple(sorted(set(out["standing_on"]) | {"floor"}))  # walking between stations
-    return out
-
-
-PLAUSIBLE = _plausible()
-
-
-def english() -> dict[str, str]:
-    """ENG.txt: every class id the files use -> its English."""
-    eng = {OBJECT_ID[o]: NAME[o] for o in OBJECTS}
-    eng.update({rid: name.replace("_", " ") for name, rid in RELATION_ID.items()})
-    eng.update({VERB_ID[v]: v for v in VERBS})  # Charades' verbs: "hold", unlike the relation "holding"
-    eng.update({ACTION_ID[a]: action_phrase(a) for a in ACTIONS})
-    return eng
+def short_name(obj: str) -> str:
+    """AGQA's short English of an object: "cup/glass/bottle" -> "cup"."""
+    return obj.split("/")[0]
 
 
 def article(obj: str) -> str:
-    return "some" if NAME[obj] in PLURAL else "a"
+    return "some" if short_name(obj) in PLURAL else "a"
 
 
-def action_phrase(action: Action) -> str:
-    """Charades' phrase of an action, also the answer of action questions: "opening a door"."""
-    return f"{GERUND[action.verb]} {article(action.obj)} {NAME[action.obj]}"
+@dataclass(frozen=True)
+class Classes:
+    """A world's objects, verbs and actions as AGQA numbers and words them: ``o1`` the person and
+    ``o2``... the objects (in ``objects``' order), ``v000``... the verbs, ``c000``... the verb-object
+    actions; the English of an action; the objects each relation can hold with in the world (the
+    distractors of negative questions)."""
+
+    world: World
+    objects: tuple[str, ...]  # the person first
+
+    @classmethod
+    def of(cls, world: World) -> Classes:
+        """A world other than the household's: the person, its fixtures, its portable things."""
+        return cls(world, ("person", *world.fixtures, *world.portable))
+
+    @cached_property
+    def object_id(self) -> dict[str, str]:
+        return {name: f"o{i + 1}" for i, name in enumerate(self.objects)}
+
+    @cached_property
+    def verb_id(self) -> dict[str, str]:
+        return {verb: f"v{i:03d}" for i, verb in enumerate(self.world.verbs)}
+
+    @cached_property
+    def action_id(self) -> dict[Action, str]:
+        return {action: f"c{i:03d}" for i, action in enumerate(self.world.actions)}
+
+    @cached_property
+    def name(self) -> dict[str, str]:
+        return {obj: short_name(obj) for obj in self.objects}
+
+    @cached_property
+    def relation_verbs(self) -> set[str]:
+        """Verbs worded as a relation ("Did they hold a cup?" asks the holding relation): no action
+        question asks them."""
+        bases = {base for base, _ in REL_FORMS.values()}
+        return {verb for verb, forms in self.world.verb_forms.items() if forms[0] in bases}
+
+    def contact_of(self, verb: str) -> str:
+        """The contact relation a verb shows in Action Genome's classes (watching touches nothing)."""
+        relation = self.world.contact[verb]
+        return relation if relation in AG_CONTACT else "not_contacting"
+
+    @cached_property
+    def plausible(self) -> dict[str, tuple[str, ...]]:
+        """Objects a relation can hold with in this world: the distractors of negative questions."""
+        actions = self.world.actions
+        out = {
+            "looking_at": self.objects[1:],
+            "contact": tuple(sorted({a.obj for a in actions if self.contact_of(a.verb) not in NOT_CONTACT})),
+        }
+        for relation in REL_FORMS:
+            if relation not in out:
+                out[relation] = tuple(sorted({a.obj for a in actions if self.contact_of(a.verb) == relation}))
+        out["standing_on"] = tuple(sorted(set(out["standing_on"]) | {"floor"}))  # walking between stations
+        return out
+
+    def action_phrase(self, action: Action) -> str:
+        """Charades' phrase of an action, also the answer of action questions: "opening a door"."""
+        return f"{self.world.gerunds[action.verb]} {article(action.obj)} {self.name[action.obj]}"
+
+    def named_action(self, action: Action) -> str:
+        """An action as a question names it: "opening the door"."""
+        return f"{self.world.gerunds[action.verb]} the {self.name[action.obj]}"
+
+    def english(self) -> dict[str, str]:
+        """ENG.txt: every class id the files use -> its English."""
+        eng = {self.object_id[o]: self.name[o] for o in self.objects}
+        eng.update({rid: name.replace("_", " ") for name, rid in RELATION_ID.items()})
+        eng.update({self.verb_id[v]: v for v in self.world.verbs})  # Charades' verbs: "hold", not "holding"
+        eng.update({self.action_id[a]: self.action_phrase(a) for a in self.world.actions})
+        return eng
 
 
-def named_action(action: Action) -> str:
-    """An action as a question names it: "opening the door"."""
-    return f"{GERUND[action.verb]} the {NAME[action.obj]}"
+HOUSEHOLD_CLASSES = Classes(HOUSEHOLD, OBJECTS)  # in STAR's order of objects
 
 
 # ---------------------------------------------------------------------------------------------
@@ -212,9 +242,10 @@ class Video:
     relations: list[dict[str, dict[str, list[str]]]]
     actions: list[ActionSpan]
     stations: list[list[str]]  # the scene's stations, each its fixture first
+    classes: Classes  # the world it is drawn from
 
 
-def _frame_relations(scene, state, rng: random.Random) -> dict[str, dict[str, list[str]]]:
+def _frame_relations(scene, state, rng: random.Random, classes: Classes) -> dict[str, dict[str, list[str]]]:
     """The person's relations to the objects seen in one frame."""
     here = scene.stations[state.station] if state.station is not None else []
     out: dict[str, dict[str, list[str]]] = {}
@@ -233,7 +264,7 @@ def _frame_relations(scene, state, rng: random.Random) -> dict[str, dict[str, li
         out[obj] = {
             "attention": [attention],
             "spatial": [spatial],
-            "contact": [contact_of(state.action.verb) if acting else "not_contacting"],
+            "contact": [classes.contact_of(state.action.verb) if acting else "not_contacting"],
             "verb": [state.action.verb] if acting else [],
         }
     if state.station is None:  # walking between stations
@@ -241,12 +272,12 @@ def _frame_relations(scene, state, rng: random.Random) -> dict[str, dict[str, li
     return out
 
 
-def make_video(video_id: str, rng: random.Random, short: bool = False) -> Video:
-    """One video: the stations of a scene of the sample's world, 3-9 actions there (a Charades
-    video has ~7), each graph state held for a few frames; ``short``: 2-3 actions, each graph
-    state one frame (the key frames a robot's perception keeps)."""
-    stations = make_scene(rng).stations
-    candidates = [a for a in ACTIONS if any(a.obj in objects for objects in stations)]
+def make_video(video_id: str, rng: random.Random, short: bool = False, classes: Classes = HOUSEHOLD_CLASSES) -> Video:
+    """One video: the stations of a scene of ``classes``' world (the sample's household by
+    default), 3-9 actions there (a Charades video has ~7), each graph state held for a few frames;
+    ``short``: 2-3 actions, each graph state one frame (the key frames a robot's perception keeps)."""
+    stations = make_scene(rng, classes.world).stations
+    candidates = [a for a in classes.world.actions if any(a.obj in objects for objects in stations)]
     plan: list[Action] = []
     for _ in range(rng.randint(2, 3) if short else rng.randint(3, 9)):
         plan.append(rng.choice([a for a in candidates if not plan or a != plan[-1]]))
@@ -254,13 +285,13 @@ def make_video(video_id: str, rng: random.Random, short: bool = False) -> Video:
     states = simulate(scene, rng, STATION_SPATIAL)
     pace = 0.0 if short else rng.lognormvariate(0.3, 0.45)  # frames per state, per video: AGQA's length spread
     frame = rng.randint(0, 40)
-    video = Video(video_id, [], [], [], [], stations)
+    video = Video(video_id, [], [], [], [], stations, classes)
     for state in states:
         first = len(video.frame_ids)
-        relations = _frame_relations(scene, state, rng)
+        relations = _frame_relations(scene, state, rng, classes)
         for held in range(1 + int(rng.expovariate(1.0) * pace)):
             if held and rng.random() < 0.35:  # a glance elsewhere, an object coming into view
-                relations = _frame_relations(scene, state, rng)
+                relations = _frame_relations(scene, state, rng, classes)
             video.frame_ids.append(f"{frame:06d}")
             video.secs.append(round(frame / FPS, 3))
             video.relations.append(relations)
@@ -274,7 +305,7 @@ def make_video(video_id: str, rng: random.Random, short: bool = False) -> Video:
             previous.last = last  # the same action over consecutive states
         else:
             occurrence = 1 + sum(a.action == action for a in video.actions)
-            video.actions.append(ActionSpan(action, first, last, f"{ACTION_ID[action]}/{occurrence}", 0.0, 0.0))
+            video.actions.append(ActionSpan(action, first, last, f"{classes.action_id[action]}/{occurrence}", 0.0, 0.0))
     for span in video.actions:
         span.start = video.secs[span.first]
         # the action lasts until the next frame shows it no longer
@@ -284,6 +315,7 @@ def make_video(video_id: str, rng: random.Random, short: bool = False) -> Video:
 
 def scene_graph(video: Video, split: str, rng: random.Random) -> dict[str, dict]:
     """The video's entry of the stsgs pickle: vertex id -> vertex, linked as AGQA links them."""
+    classes = video.classes
     graph: dict[str, dict] = {}
     latest: dict[str, dict] = {}  # class id -> its vertex in the latest frame that has it
 
@@ -312,7 +344,7 @@ def scene_graph(video: Video, split: str, rng: random.Random) -> dict[str, dict]
         link(frame, "frame")
         by_class: dict[str, dict] = {}
         for obj, kinds in relations.items():
-            cls = OBJECT_ID[obj]
+            cls = classes.object_id[obj]
             visible = rng.random() > 0.05
             bbox = None
             if visible:
@@ -333,7 +365,7 @@ def scene_graph(video: Video, split: str, rng: random.Random) -> dict[str, dict]
                 "verb": [],
                 "visible": visible,
                 "bbox": bbox,
-                "metadata": {"tag": f"{video.video_id}.mp4/{NAME[obj]}/{fid}", "set": split},
+                "metadata": {"tag": f"{video.video_id}.mp4/{classes.name[obj]}/{fid}", "set": split},
                 "frame_num": fid,
                 "secs": secs,
                 "next": None,
@@ -343,7 +375,7 @@ def scene_graph(video: Video, split: str, rng: random.Random) -> dict[str, dict]
             frame["objects"]["vertices"].append(vertex)
             for kind, names in kinds.items():
                 for name in names:
-                    rcls = VERB_ID[name] if kind == "verb" else RELATION_ID[name]
+                    rcls = classes.verb_id[name] if kind == "verb" else RELATION_ID[name]
                     relation = by_class.get(rcls)
                     if relation is None:
                         relation = {
@@ -363,12 +395,12 @@ def scene_graph(video: Video, split: str, rng: random.Random) -> dict[str, dict]
                     vertex[kind].append(relation)
     for span in video.actions:
         frames = [graph[fid] for fid in video.frame_ids[span.first : span.last + 1]]
-        cls = OBJECT_ID[span.action.obj]
+        cls = classes.object_id[span.action.obj]
         vertex = {
             "id": span.vertex_id,
             "type": "action",
-            "charades": ACTION_ID[span.action],
-            "phrase": action_phrase(span.action),
+            "charades": classes.action_id[span.action],
+            "phrase": classes.action_phrase(span.action),
             "start": span.start,
             "end": span.end,
             "length": round(span.length, 3),
@@ -448,6 +480,7 @@ class VideoQuestions:
 
     def __init__(self, video: Video, split: str):
         self.video = video
+        self.c = video.classes
         self.split = split
         n = len(video.frame_ids)
         self.all = range(n)
@@ -498,7 +531,7 @@ class VideoQuestions:
         """Whether a question asks about a held-out composition: a relation in its arguments (or
         its answer) with an object in its arguments."""
         relations = {a for a in args if isinstance(a, str) and a in REL_FORMS} | {_RELATION_OF.get(answer)}
-        objects = {a for a in args if isinstance(a, str) and a in OBJECT_ID}
+        objects = {a for a in args if isinstance(a, str) and a in self.c.object_id}
         return any((r, o) in NOVEL_COMPOSITIONS for r in relations for o in objects)
 
     # -- grounding pieces
@@ -507,7 +540,7 @@ class VideoQuestions:
         return [self.video.frame_ids[i] for i in frames]
 
     def object_ids(self, obj: str, frames: range) -> list[str]:
-        return [f"{OBJECT_ID[obj]}/{self.video.frame_ids[i]}" for i in self.present.get(obj, ()) if i in frames]
+        return [f"{self.c.object_id[obj]}/{self.video.frame_ids[i]}" for i in self.present.get(obj, ()) if i in frames]
 
     def relation_ids(self, relation: str, frames: range) -> list[str]:
         names = [relation] if relation != "contact" else [r for r in AG_CONTACT if r not in NOT_CONTACT]
@@ -527,33 +560,33 @@ class VideoQuestions:
 
     def _c_obj_exists(self):
         for relation in REL_FORMS:
-            for obj in PLAUSIBLE[relation]:
+            for obj in self.c.plausible[relation]:
                 if self.asked(relation, obj):
                     yield _yes_no(self.holds(relation, obj, self.all)), (relation, obj)
 
     def _r_obj_exists(self, relation, obj):
-        text = f"Did they {REL_FORMS[relation][0]} {article(obj)} {NAME[obj]}?"
-        program = f"Exists({OBJECT_ID[obj]}, Iterate(video, Filter(frame, {_rid(relation)})))"
-        grounding = self._whole(text, {NAME[obj]: self.object_ids(obj, self.all)})
-        return Rendered(text, program, f"yes-no-{OBJECT_ID[obj]}", grounding)
+        text = f"Did they {REL_FORMS[relation][0]} {article(obj)} {self.c.name[obj]}?"
+        program = f"Exists({self.c.object_id[obj]}, Iterate(video, Filter(frame, {_rid(relation)})))"
+        grounding = self._whole(text, {self.c.name[obj]: self.object_ids(obj, self.all)})
+        return Rendered(text, program, f"yes-no-{self.c.object_id[obj]}", grounding)
 
     def _c_obj_exists_time(self):
         for span, when, frames in self.ranges:
             for relation in REL_FORMS:
-                for obj in PLAUSIBLE[relation]:
+                for obj in self.c.plausible[relation]:
                     if self.asked(relation, obj):
                         yield _yes_no(self.holds(relation, obj, frames)), (relation, obj, span, when)
 
     def _r_obj_exists_time(self, relation, obj, span, when):
         frames = self._range(span, when)
-        text = f"Did they {REL_FORMS[relation][0]} {article(obj)} {NAME[obj]} {when} {named_action(span.action)}?"
-        program = f"Exists({OBJECT_ID[obj]}, Iterate({_iterate(when, span)}, Filter(frame, {_rid(relation)})))"
-        grounding = self._temporal(text, span, when, {NAME[obj]: self.object_ids(obj, frames)})
-        return Rendered(text, program, f"yes-no-{OBJECT_ID[obj]}", grounding)
+        text = f"Did they {REL_FORMS[relation][0]} {article(obj)} {self.c.name[obj]} {when} {self.c.named_action(span.action)}?"
+        program = f"Exists({self.c.object_id[obj]}, Iterate({_iterate(when, span)}, Filter(frame, {_rid(relation)})))"
+        grounding = self._temporal(text, span, when, {self.c.name[obj]: self.object_ids(obj, frames)})
+        return Rendered(text, program, f"yes-no-{self.c.object_id[obj]}", grounding)
 
     def _pairs(self):
         for relation in REL_FORMS:
-            objects = [o for o in PLAUSIBLE[relation] if self.asked(relation, o)]
+            objects = [o for o in self.c.plausible[relation] if self.asked(relation, o)]
             for i, a in enumerate(objects):
                 for b in objects[i + 1 :]:
                     yield relation, a, b, self.holds(relation, a, self.all), self.holds(relation, b, self.all)
@@ -563,36 +596,46 @@ class VideoQuestions:
             yield _yes_no(has_a and has_b), (relation, a, b)
 
     def _r_obj_and(self, relation, a, b):
-        text = f"Did they {REL_FORMS[relation][0]} both {article(a)} {NAME[a]} and {article(b)} {NAME[b]}?"
+        text = (
+            f"Did they {REL_FORMS[relation][0]} both {article(a)} {self.c.name[a]} and {article(b)} {self.c.name[b]}?"
+        )
         program = (
-            f"And(Exists({OBJECT_ID[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
-            f"Exists({OBJECT_ID[b]}, Iterate(video, Filter(frame, {_rid(relation)}))))"
+            f"And(Exists({self.c.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
+            f"Exists({self.c.object_id[b]}, Iterate(video, Filter(frame, {_rid(relation)}))))"
         )
         grounding = self._whole(
-            text, {f" {NAME[a]} and": self.object_ids(a, self.all), f" {NAME[b]}?": self.object_ids(b, self.all)}
+            text,
+            {
+                f" {self.c.name[a]} and": self.object_ids(a, self.all),
+                f" {self.c.name[b]}?": self.object_ids(b, self.all),
+            },
         )
-        return Rendered(text, program, f"and-{OBJECT_ID[a]}-{OBJECT_ID[b]}", grounding)
+        return Rendered(text, program, f"and-{self.c.object_id[a]}-{self.c.object_id[b]}", grounding)
 
     def _c_obj_xor(self):
         for relation, a, b, has_a, has_b in self._pairs():
             yield _yes_no(has_a != has_b), (relation, a, b)
 
     def _r_obj_xor(self, relation, a, b):
-        text = f"Did they {REL_FORMS[relation][0]} {article(a)} {NAME[a]} or {article(b)} {NAME[b]} but not both?"
+        text = f"Did they {REL_FORMS[relation][0]} {article(a)} {self.c.name[a]} or {article(b)} {self.c.name[b]} but not both?"
         program = (
-            f"Xor(Exists({OBJECT_ID[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
-            f"Exists({OBJECT_ID[b]}, Iterate(video, Filter(frame, {_rid(relation)}))))"
+            f"Xor(Exists({self.c.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
+            f"Exists({self.c.object_id[b]}, Iterate(video, Filter(frame, {_rid(relation)}))))"
         )
         grounding = self._whole(
-            text, {f" {NAME[a]} or": self.object_ids(a, self.all), f" {NAME[b]} but": self.object_ids(b, self.all)}
+            text,
+            {
+                f" {self.c.name[a]} or": self.object_ids(a, self.all),
+                f" {self.c.name[b]} but": self.object_ids(b, self.all),
+            },
         )
-        return Rendered(text, program, f"xor-{OBJECT_ID[a]}-{OBJECT_ID[b]}", grounding)
+        return Rendered(text, program, f"xor-{self.c.object_id[a]}-{self.c.object_id[b]}", grounding)
 
     def _c_obj_what(self):
         for relation in REL_FORMS:
             objects = self.objects_with(relation, self.all)
             if len(objects) == 1 and self.asked(relation, objects[0]):
-                yield NAME[objects[0]], (relation,)
+                yield self.c.name[objects[0]], (relation,)
 
     def _r_obj_what(self, relation):
         text = f"What were they {REL_FORMS[relation][1]}?"
@@ -605,32 +648,34 @@ class VideoQuestions:
             for relation in REL_FORMS:
                 objects = self.objects_with(relation, frames)
                 if len(objects) == 1 and self.asked(relation, objects[0]):
-                    yield NAME[objects[0]], (relation, span, when)
+                    yield self.c.name[objects[0]], (relation, span, when)
 
     def _r_obj_what_time(self, relation, span, when):
         frames = self._range(span, when)
         part = REL_FORMS[relation][1]
-        text = f"What were they {part} {when} {named_action(span.action)}?"
+        text = f"What were they {part} {when} {self.c.named_action(span.action)}?"
         program = f"Query(objects, Iterate({_iterate(when, span)}, Filter(frame, {_rid(relation)})))"
         grounding = self._temporal(text, span, when, {part: self.relation_ids(relation, frames)})
         return Rendered(text, program, _rid(relation), grounding)
 
     def _c_obj_choose(self):
         for relation in REL_FORMS:
-            has = [o for o in PLAUSIBLE[relation] if self.holds(relation, o, self.all) and self.asked(relation, o)]
-            hasnt = [o for o in PLAUSIBLE[relation] if o not in has and self.asked(relation, o)]
+            has = [
+                o for o in self.c.plausible[relation] if self.holds(relation, o, self.all) and self.asked(relation, o)
+            ]
+            hasnt = [o for o in self.c.plausible[relation] if o not in has and self.asked(relation, o)]
             for a in has:
                 for b in hasnt:
-                    yield from _both_orders(NAME[a], relation, a, b)
+                    yield from _both_orders(self.c.name[a], relation, a, b)
 
     def _r_obj_choose(self, relation, a, b):
-        text = f"Were they {REL_FORMS[relation][1]} the {NAME[a]} or the {NAME[b]}?"
+        text = f"Were they {REL_FORMS[relation][1]} the {self.c.name[a]} or the {self.c.name[b]}?"
         program = (
-            f"Choose(Exists({OBJECT_ID[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
-            f"{OBJECT_ID[a]}, {OBJECT_ID[b]})"
+            f"Choose(Exists({self.c.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
+            f"{self.c.object_id[a]}, {self.c.object_id[b]})"
         )
         grounding = self._choice(text, a, b)
-        return Rendered(text, program, f"{OBJECT_ID[a]}-{OBJECT_ID[b]}", grounding)
+        return Rendered(text, program, f"{self.c.object_id[a]}-{self.c.object_id[b]}", grounding)
 
     def _c_obj_first_choose(self):
         for relation in REL_FORMS:
@@ -638,13 +683,13 @@ class VideoQuestions:
             for a in objects:
                 for b in objects:
                     if a != b and self.first(relation, a) < self.first(relation, b):
-                        yield from _both_orders(NAME[a], relation, a, b)
+                        yield from _both_orders(self.c.name[a], relation, a, b)
 
     def _r_obj_first_choose(self, relation, a, b):
-        text = f"Which were they {REL_FORMS[relation][1]} first, the {NAME[a]} or the {NAME[b]}?"
-        program = f"Choose(First(Iterate(video, Filter(frame, {_rid(relation)}))), {OBJECT_ID[a]}, {OBJECT_ID[b]})"
+        text = f"Which were they {REL_FORMS[relation][1]} first, the {self.c.name[a]} or the {self.c.name[b]}?"
+        program = f"Choose(First(Iterate(video, Filter(frame, {_rid(relation)}))), {self.c.object_id[a]}, {self.c.object_id[b]})"
         grounding = self._choice(text, a, b)
-        return Rendered(text, program, f"{OBJECT_ID[a]}-{OBJECT_ID[b]}", grounding)
+        return Rendered(text, program, f"{self.c.object_id[a]}-{self.c.object_id[b]}", grounding)
 
     def _c_obj_first_verify(self):
         for relation in REL_FORMS:
@@ -658,10 +703,10 @@ class VideoQuestions:
                     yield _yes_no(start == starts[0]), (relation, obj)
 
     def _r_obj_first_verify(self, relation, obj):
-        text = f"Was the {NAME[obj]} the first thing they were {REL_FORMS[relation][1]}?"
-        program = f"Equals(First(Iterate(video, Filter(frame, {_rid(relation)}))), {OBJECT_ID[obj]})"
-        grounding = self._whole(text, {NAME[obj]: self.object_ids(obj, self.all)})
-        return Rendered(text, program, f"yes-no-{OBJECT_ID[obj]}", grounding)
+        text = f"Was the {self.c.name[obj]} the first thing they were {REL_FORMS[relation][1]}?"
+        program = f"Equals(First(Iterate(video, Filter(frame, {_rid(relation)}))), {self.c.object_id[obj]})"
+        grounding = self._whole(text, {self.c.name[obj]: self.object_ids(obj, self.all)})
+        return Rendered(text, program, f"yes-no-{self.c.object_id[obj]}", grounding)
 
     def _c_obj_first_last(self):
         for relation in REL_FORMS:
@@ -671,7 +716,7 @@ class VideoQuestions:
                 ranked = sorted(objects, key=moment)
                 unique = len(ranked) == 1 or (len(ranked) > 1 and moment(ranked[0]) < moment(ranked[1]))
                 if unique and self.asked(relation, ranked[0]):
-                    yield NAME[ranked[0]], (relation, which)
+                    yield self.c.name[ranked[0]], (relation, which)
 
     def _r_obj_first_last(self, relation, which):
         text = f"What was the {which} thing they were {REL_FORMS[relation][1]}?"
@@ -680,69 +725,69 @@ class VideoQuestions:
         return Rendered(text, program, f"{which}-{_rid(relation)}", grounding)
 
     def _c_obj_act_what(self):
-        for verb in VERBS:
+        for verb in self.c.world.verbs:
             objects = self.verbed(verb, self.all)
             if len(objects) == 1:
-                yield NAME[objects[0]], (verb,)
+                yield self.c.name[objects[0]], (verb,)
 
     def _r_obj_act_what(self, verb):
-        text = f"What did they {VERB_FORMS[verb][0]}?"
-        program = f"Query(objects, Iterate(video, Filter(frame, {VERB_ID[verb]})))"
-        grounding = self._whole(text, {VERB_FORMS[verb][0]: self._verb_ids(verb, self.all)})
-        return Rendered(text, program, VERB_ID[verb], grounding)
+        text = f"What did they {self.c.world.verb_forms[verb][0]}?"
+        program = f"Query(objects, Iterate(video, Filter(frame, {self.c.verb_id[verb]})))"
+        grounding = self._whole(text, {self.c.world.verb_forms[verb][0]: self._verb_ids(verb, self.all)})
+        return Rendered(text, program, self.c.verb_id[verb], grounding)
 
     def _c_obj_act_choose(self):
-        for verb in VERBS:
+        for verb in self.c.world.verbs:
             done = self.verbed(verb, self.all)
-            others = [o for o in VERB_OBJECTS[verb] if o not in done]
+            others = [o for o in self.c.world.verb_objects[verb] if o not in done]
             for a in done:
                 for b in others:
-                    yield from _both_orders(NAME[a], verb, a, b)
+                    yield from _both_orders(self.c.name[a], verb, a, b)
 
     def _r_obj_act_choose(self, verb, a, b):
-        text = f"Did they {VERB_FORMS[verb][0]} the {NAME[a]} or the {NAME[b]}?"
+        text = f"Did they {self.c.world.verb_forms[verb][0]} the {self.c.name[a]} or the {self.c.name[b]}?"
         program = (
-            f"Choose(Exists({OBJECT_ID[a]}, Iterate(video, Filter(frame, {VERB_ID[verb]}))), "
-            f"{OBJECT_ID[a]}, {OBJECT_ID[b]})"
+            f"Choose(Exists({self.c.object_id[a]}, Iterate(video, Filter(frame, {self.c.verb_id[verb]}))), "
+            f"{self.c.object_id[a]}, {self.c.object_id[b]})"
         )
         grounding = self._choice(text, a, b)
-        return Rendered(text, program, f"{VERB_ID[verb]}-{OBJECT_ID[a]}-{OBJECT_ID[b]}", grounding)
+        return Rendered(text, program, f"{self.c.verb_id[verb]}-{self.c.object_id[a]}-{self.c.object_id[b]}", grounding)
 
     def _c_obj_act_time(self):
         for span, when, frames in self.ranges:
-            for verb in VERBS:
+            for verb in self.c.world.verbs:
                 objects = self.verbed(verb, frames)
                 if len(objects) == 1:
-                    yield NAME[objects[0]], (verb, span, when)
+                    yield self.c.name[objects[0]], (verb, span, when)
 
     def _r_obj_act_time(self, verb, span, when):
         frames = self._range(span, when)
-        text = f"What did they {VERB_FORMS[verb][0]} {when} {named_action(span.action)}?"
-        program = f"Query(objects, Iterate({_iterate(when, span)}, Filter(frame, {VERB_ID[verb]})))"
-        grounding = self._temporal(text, span, when, {VERB_FORMS[verb][0]: self._verb_ids(verb, frames)})
-        return Rendered(text, program, VERB_ID[verb], grounding)
+        text = f"What did they {self.c.world.verb_forms[verb][0]} {when} {self.c.named_action(span.action)}?"
+        program = f"Query(objects, Iterate({_iterate(when, span)}, Filter(frame, {self.c.verb_id[verb]})))"
+        grounding = self._temporal(text, span, when, {self.c.world.verb_forms[verb][0]: self._verb_ids(verb, frames)})
+        return Rendered(text, program, self.c.verb_id[verb], grounding)
 
     def _c_act_what_time(self):
         actions = self.video.actions
         for span in self.unique:
             i = actions.index(span)
             if i + 1 < len(actions):
-                yield action_phrase(actions[i + 1].action), (span, "after")
+                yield self.c.action_phrase(actions[i + 1].action), (span, "after")
             if i > 0:
-                yield action_phrase(actions[i - 1].action), (span, "before")
+                yield self.c.action_phrase(actions[i - 1].action), (span, "before")
 
     def _r_act_what_time(self, span, when):
-        text = f"What did they do {'right ' if when == 'after' else 'just '}{when} {named_action(span.action)}?"
+        text = f"What did they do {'right ' if when == 'after' else 'just '}{when} {self.c.named_action(span.action)}?"
         program = f"Query(actions, {'First' if when == 'after' else 'Last'}(Iterate({_iterate(when, span)}, actions)))"
         # the neighbouring action is found among the frames on that side of the named one
         grounding = self._temporal(text, span, when, {})
-        return Rendered(text, program, ACTION_ID[span.action], grounding)
+        return Rendered(text, program, self.c.action_id[span.action], grounding)
 
     def _c_act_first_last(self):
         actions = self.video.actions
         if len(actions) >= 2:
-            yield action_phrase(actions[0].action), ("first",)
-            yield action_phrase(actions[-1].action), ("last",)
+            yield self.c.action_phrase(actions[0].action), ("first",)
+            yield self.c.action_phrase(actions[-1].action), ("last",)
 
     def _r_act_first_last(self, which):
         text = f"What did they do {which}?"
@@ -756,11 +801,11 @@ class VideoQuestions:
                     yield ("Before" if a.last < b.first else "After"), (a, b)
 
     def _r_act_order_choose(self, a, b):
-        done = f"{VERB_FORMS[a.action.verb][0]} the {NAME[a.action.obj]}"
-        text = f"Did they {done} before or after {named_action(b.action)}?"
+        done = f"{self.c.world.verb_forms[a.action.verb][0]} the {self.c.name[a.action.obj]}"
+        text = f"Did they {done} before or after {self.c.named_action(b.action)}?"
         program = f"Compare(Before({a.vertex_id}, {b.vertex_id}), before, after)"
-        grounding = self._whole(text, {done: [a.vertex_id], named_action(b.action): [b.vertex_id]})
-        return Rendered(text, program, f"{ACTION_ID[a.action]}-{ACTION_ID[b.action]}", grounding)
+        grounding = self._whole(text, {done: [a.vertex_id], self.c.named_action(b.action): [b.vertex_id]})
+        return Rendered(text, program, f"{self.c.action_id[a.action]}-{self.c.action_id[b.action]}", grounding)
 
     def _c_act_first_verify(self):
         actions = self.video.actions
@@ -770,36 +815,40 @@ class VideoQuestions:
                 yield _yes_no(span is actions[-1]), (span, "last")
 
     def _r_act_first_verify(self, span, which):
-        text = f"Were they {named_action(span.action)} {which}?"
+        text = f"Were they {self.c.named_action(span.action)} {which}?"
         program = f"Equals({which.title()}(Iterate(video, actions)), {span.vertex_id})"
-        return Rendered(text, program, f"{which}-{ACTION_ID[span.action]}", self._whole(text, {}))
+        return Rendered(text, program, f"{which}-{self.c.action_id[span.action]}", self._whole(text, {}))
 
     def _c_act_or_choose(self):
         for span in self.unique:
             obj = span.action.obj
-            for verb in OBJECT_VERBS[obj]:
-                if Action(verb, obj, VERB_FORMS[verb]) not in self.performed:
-                    answer = f"{VERB_FORMS[span.action.verb][1]} the {NAME[obj]}"
+            for verb in self.c.world.object_verbs[obj]:
+                if self.c.world.action(verb, obj) not in self.performed:
+                    answer = f"{self.c.world.verb_forms[span.action.verb][1]} the {self.c.name[obj]}"
                     yield answer, (obj, span.action.verb, verb, span)
                     yield answer, (obj, verb, span.action.verb, span)
 
     def _r_act_or_choose(self, obj, first, second, span):
-        text = f"Did they {VERB_FORMS[first][0]} the {NAME[obj]} or {it_phrase(second)}?"
-        program = f"Choose(Exists({span.vertex_id}, video), {VERB_ID[first]}, {VERB_ID[second]})"
-        grounding = self._whole(text, {f"the {NAME[obj]}": self.object_ids(obj, self.all)})
-        return Rendered(text, program, f"{OBJECT_ID[obj]}-{VERB_ID[first]}-{VERB_ID[second]}", grounding)
+        text = (
+            f"Did they {self.c.world.verb_forms[first][0]} the {self.c.name[obj]} or {self.c.world.it_phrase(second)}?"
+        )
+        program = f"Choose(Exists({span.vertex_id}, video), {self.c.verb_id[first]}, {self.c.verb_id[second]})"
+        grounding = self._whole(text, {f"the {self.c.name[obj]}": self.object_ids(obj, self.all)})
+        return Rendered(
+            text, program, f"{self.c.object_id[obj]}-{self.c.verb_id[first]}-{self.c.verb_id[second]}", grounding
+        )
 
     def _c_act_exists(self):
         for obj in sorted(self.present):
-            for verb in OBJECT_VERBS.get(obj, ()):
-                if verb not in RELATION_VERBS:
-                    yield _yes_no(Action(verb, obj, VERB_FORMS[verb]) in self.performed), (verb, obj)
+            for verb in self.c.world.object_verbs.get(obj, ()):
+                if verb not in self.c.relation_verbs:
+                    yield _yes_no(self.c.world.action(verb, obj) in self.performed), (verb, obj)
 
     def _r_act_exists(self, verb, obj):
-        action = ACTION_ID[Action(verb, obj, VERB_FORMS[verb])]
-        text = f"Did they {VERB_FORMS[verb][0]} the {NAME[obj]}?"
+        action = self.c.action_id[self.c.world.action(verb, obj)]
+        text = f"Did they {self.c.world.verb_forms[verb][0]} the {self.c.name[obj]}?"
         program = f"Exists({action}, Iterate(video, actions))"
-        grounding = self._whole(text, {f"the {NAME[obj]}": self.object_ids(obj, self.all)})
+        grounding = self._whole(text, {f"the {self.c.name[obj]}": self.object_ids(obj, self.all)})
         return Rendered(text, program, f"yes-no-{action}", grounding)
 
     def _durations(self):
@@ -812,14 +861,16 @@ class VideoQuestions:
 
     def _c_act_longer_choose(self):
         for longer, shorter in self._durations():
-            yield action_phrase(longer.action), (longer, shorter)
-            yield action_phrase(longer.action), (shorter, longer)
+            yield self.c.action_phrase(longer.action), (longer, shorter)
+            yield self.c.action_phrase(longer.action), (shorter, longer)
 
     def _r_act_longer_choose(self, a, b):
-        text = f"Were they {named_action(a.action)} or {named_action(b.action)} for longer?"
+        text = f"Were they {self.c.named_action(a.action)} or {self.c.named_action(b.action)} for longer?"
         program = f"Choose(Longer(Length({a.vertex_id}), Length({b.vertex_id})), {a.vertex_id}, {b.vertex_id})"
-        grounding = self._whole(text, {named_action(a.action): [a.vertex_id], named_action(b.action): [b.vertex_id]})
-        return Rendered(text, program, f"{ACTION_ID[a.action]}-{ACTION_ID[b.action]}", grounding)
+        grounding = self._whole(
+            text, {self.c.named_action(a.action): [a.vertex_id], self.c.named_action(b.action): [b.vertex_id]}
+        )
+        return Rendered(text, program, f"{self.c.action_id[a.action]}-{self.c.action_id[b.action]}", grounding)
 
     def _c_act_longer_verify(self):
         for longer, shorter in self._durations():
@@ -827,10 +878,12 @@ class VideoQuestions:
             yield "No", (shorter, longer)
 
     def _r_act_longer_verify(self, a, b):
-        text = f"Were they {named_action(a.action)} for longer than they were {named_action(b.action)}?"
+        text = f"Were they {self.c.named_action(a.action)} for longer than they were {self.c.named_action(b.action)}?"
         program = f"Longer(Length({a.vertex_id}), Length({b.vertex_id}))"
-        grounding = self._whole(text, {named_action(a.action): [a.vertex_id], named_action(b.action): [b.vertex_id]})
-        return Rendered(text, program, f"{ACTION_ID[a.action]}-{ACTION_ID[b.action]}", grounding)
+        grounding = self._whole(
+            text, {self.c.named_action(a.action): [a.vertex_id], self.c.named_action(b.action): [b.vertex_id]}
+        )
+        return Rendered(text, program, f"{self.c.action_id[a.action]}-{self.c.action_id[b.action]}", grounding)
 
     def _c_rel_what_time(self):
         contacts = [r for r in REL_FORMS if r in AG_CONTACT]
@@ -842,29 +895,29 @@ class VideoQuestions:
 
     def _r_rel_what_time(self, obj, span, when):
         frames = self._range(span, when)
-        text = f"What were they doing to the {NAME[obj]} {when} {named_action(span.action)}?"
-        program = f"Query(relations, Iterate({_iterate(when, span)}, Filter(frame, {OBJECT_ID[obj]})))"
-        grounding = self._temporal(text, span, when, {f"the {NAME[obj]}": self.object_ids(obj, frames)})
-        return Rendered(text, program, OBJECT_ID[obj], grounding)
+        text = f"What were they doing to the {self.c.name[obj]} {when} {self.c.named_action(span.action)}?"
+        program = f"Query(relations, Iterate({_iterate(when, span)}, Filter(frame, {self.c.object_id[obj]})))"
+        grounding = self._temporal(text, span, when, {f"the {self.c.name[obj]}": self.object_ids(obj, frames)})
+        return Rendered(text, program, self.c.object_id[obj], grounding)
 
     def _c_rel_while_verify(self):
         for span in self.unique:
             frames = self.action_frames(span)
             for obj in sorted({o for i in frames for o in self.video.relations[i]}):
                 for relation in REL_FORMS:
-                    if obj in PLAUSIBLE[relation] and self.asked(relation, obj):
+                    if obj in self.c.plausible[relation] and self.asked(relation, obj):
                         yield _yes_no(self.holds(relation, obj, frames)), (relation, obj, span)
 
     def _r_rel_while_verify(self, relation, obj, span):
         frames = self.action_frames(span)
-        text = f"Were they {REL_FORMS[relation][1]} the {NAME[obj]} while {named_action(span.action)}?"
-        program = f"Exists({OBJECT_ID[obj]}, Iterate({span.vertex_id}, Filter(frame, {_rid(relation)})))"
+        text = f"Were they {REL_FORMS[relation][1]} the {self.c.name[obj]} while {self.c.named_action(span.action)}?"
+        program = f"Exists({self.c.object_id[obj]}, Iterate({span.vertex_id}, Filter(frame, {_rid(relation)})))"
         grounding = {
             **_span(text, REL_FORMS[relation][1], self.relation_ids(relation, frames)),
-            **_span(text, f"the {NAME[obj]}", self.object_ids(obj, frames)),
-            **_span(text, named_action(span.action), [span.vertex_id]),
+            **_span(text, f"the {self.c.name[obj]}", self.object_ids(obj, frames)),
+            **_span(text, self.c.named_action(span.action), [span.vertex_id]),
         }
-        return Rendered(text, program, f"{_rid(relation)}-{OBJECT_ID[obj]}", grounding)
+        return Rendered(text, program, f"{_rid(relation)}-{self.c.object_id[obj]}", grounding)
 
     # -- helpers for temporal questions
 
@@ -873,7 +926,7 @@ class VideoQuestions:
 
     def _verb_ids(self, verb: str, frames: range) -> list[str]:
         hits = sorted({i for (v, _), idx in self.verb.items() if v == verb for i in idx if i in frames})
-        return [f"{VERB_ID[verb]}/{self.video.frame_ids[i]}" for i in hits]
+        return [f"{self.c.verb_id[verb]}/{self.video.frame_ids[i]}" for i in hits]
 
     def _whole(self, text: str, named: dict[str, list[str]]) -> dict[str, list[str]]:
         """Grounding of a question about the whole video ("X-X") and what it names."""
@@ -885,7 +938,11 @@ class VideoQuestions:
     def _choice(self, text: str, a: str, b: str) -> dict[str, list[str]]:
         """Grounding of "... the A or the B?": the whole video, and the two objects' entries."""
         return self._whole(
-            text, {f"the {NAME[a]} or": self.object_ids(a, self.all), f"the {NAME[b]}?": self.object_ids(b, self.all)}
+            text,
+            {
+                f"the {self.c.name[a]} or": self.object_ids(a, self.all),
+                f"the {self.c.name[b]}?": self.object_ids(b, self.all),
+            },
         )
 
     def _temporal(self, text: str, span: ActionSpan, when: str, named: dict[str, list[str]]) -> dict[str, list[str]]:
@@ -893,7 +950,7 @@ class VideoQuestions:
         the frames on that side of it, and what the question names within them."""
         grounding = {
             **_span(text, when, self.frame_ids(self._range(span, when))),
-            **_span(text, named_action(span.action), [span.vertex_id]),
+            **_span(text, self.c.named_action(span.action), [span.vertex_id]),
         }
         for fragment, ids in named.items():
             grounding.update(_span(text, fragment, ids))
@@ -904,15 +961,6 @@ def _both_orders(answer: str, key: str, a: Any, b: Any) -> Iterator[tuple[str, t
     """A two-option question asked both ways round: "the A or the B" and "the B or the A"."""
     yield answer, (key, a, b)
     yield answer, (key, b, a)
-
-
-# verbs whose particle goes after "it": "put it down", not "put down it"
-_PARTICLE_VERBS = {"put": "put it down", "tidy": "tidy it up", "turn": "turn it on"}
-
-
-def it_phrase(verb: str) -> str:
-    """The verb's base form acting on "it": "open it", "sit on it", "put it down"."""
-    return _PARTICLE_VERBS.get(verb, f"{VERB_FORMS[verb][0]} it")
 
 
 def _yes_no(value: bool) -> str:
@@ -1117,10 +1165,12 @@ def questioned_videos(
     questions_per_video: int | None = None,
     stream: str = "",
     short_share: float = 0.0,
+    worlds: Sequence[Classes] = (HOUSEHOLD_CLASSES,),
 ) -> Iterator[tuple[Video, list[dict], random.Random]]:
     """(video, question records, the video's random stream, for what is drawn after) per video of
     one split, in order: AGQA 2.0's questions per video, or ``questions_per_video``; a
-    ``short_share`` of the videos short (:func:`make_video`).
+    ``short_share`` of the videos short (:func:`make_video`); the videos' worlds ``worlds`` in
+    turn.
 
     Each video has its own random stream (seeded by ``seed``, ``stream``, the split and its index),
     so a video's content does not depend on the ones before it.
@@ -1132,7 +1182,7 @@ def questioned_videos(
         video_id = new_video_id(video_ids, taken)
         short = rng.random() < short_share
         while True:  # a scene too plain for its quota is drawn again
-            video = make_video(video_id, rng, short)
+            video = make_video(video_id, rng, short, worlds[index % len(worlds)])
             records = video_questions(video, split, quota, rng)
             if records is not None:
                 break
@@ -1226,7 +1276,7 @@ def write_agqa_sample(
     video_ids = random.Random(f"{seed}/video-ids")
     taken = set() if taken is None else taken
     with atomic_dir(out) as tmp:
-        (tmp / "ENG.txt").write_text(json.dumps(english(), indent=0), encoding="utf-8")
+        (tmp / "ENG.txt").write_text(json.dumps(HOUSEHOLD_CLASSES.english(), indent=0), encoding="utf-8")
         return {
             split: write_split(
                 tmp, split, n, seed, video_ids, taken, questions_per_video, reworded, novel_phrasing and split == "test"

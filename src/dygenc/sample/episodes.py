@@ -32,20 +32,29 @@ from __future__ import annotations
 import json
 import random
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
 from dygenc.data.agqa import parse_question
 from dygenc.io import atomic_dir
-from dygenc.sample.agqa import NAME, NOT_CONTACT, Video, in_contact, questioned_videos
+from dygenc.sample.agqa import (
+    HOUSEHOLD_CLASSES,
+    NOT_CONTACT,
+    Classes,
+    Video,
+    in_contact,
+    questioned_videos,
+    short_name,
+)
 from dygenc.sample.phrasing import reword
-from dygenc.sample.world import ATTRIBUTES, SUPPORT, VERB_FORMS
+from dygenc.sample.world import ATTRIBUTES, SUPPORT, World
 
 SPLITS = ("train", "test")
 WRITTEN_ATTENTION = ("looking_at",)  # the attention relations written; the others are absences
 # AGQA's short names of the objects whose labels are longer ("cup" -> "cup/glass/bottle")
-_LABEL_OF = {short: label for label, short in NAME.items() if short != label}
+_LABEL_OF = {short: label for label, short in HOUSEHOLD_CLASSES.name.items() if short != label}
 # perception's words for the relations the episodes hold (the others lose their "_"): never a
 # verb's base form, which would read as an action
 PERCEIVED_RELATIONS = {
@@ -88,19 +97,19 @@ def perceived_wording(video: Video, rng: random.Random) -> Wording:
     one of its plain wordings; each verb in its base form with its particle."""
     objects = {}
     for obj in sorted({obj for relations in video.relations for obj in relations}):
-        name = NAME[obj]
+        name = short_name(obj)
         if obj in ATTRIBUTES and rng.random() < ATTRIBUTE_SHARE:
             attribute = rng.choice(ATTRIBUTES[obj])
             name = f"{name} {attribute}" if attribute.startswith("with ") else f"{attribute} {name}"
         objects[obj] = name
-    edges = {verb: forms[0] for verb, forms in VERB_FORMS.items()}
+    edges = {verb: forms[0] for verb, forms in video.classes.world.verb_forms.items()}
     relations = {
         name for relations in video.relations for kinds in relations.values() for k in kinds.values() for name in k
     }
     for relation in sorted(relations | set(SUPPORT)):
         if relation not in edges:
             edges[relation] = rng.choice(PERCEIVED_RELATIONS.get(relation, (relation.replace("_", " "),)))
-    return Wording(objects, edges, {NAME[obj]: label for obj, label in objects.items()})
+    return Wording(objects, edges, {short_name(obj): label for obj, label in objects.items()})
 
 
 def frames(video: Video, support: dict[str, tuple[str, str]], wording: Wording) -> list[dict]:
@@ -145,14 +154,22 @@ def question_item(question_id: str, record: dict, wording: random.Random, labels
 
 
 def episodes(
-    split: str, questions: int, per_video: int, seed: int, taken: set[str], short_share: float, perceived_share: float
+    split: str,
+    questions: int,
+    per_video: int,
+    seed: int,
+    taken: set[str],
+    short_share: float,
+    perceived_share: float,
+    worlds: Sequence[Classes] = (HOUSEHOLD_CLASSES,),
 ):
     """The split's episode records, one per video of ``per_video`` questions (the last ones fewer),
     a ``short_share`` of them short (:func:`dygenc.sample.agqa.make_video`), a ``perceived_share``
-    worded as perception words them (:func:`perceived_wording`, drawn from a stream of its own)."""
+    worded as perception words them (:func:`perceived_wording`, drawn from a stream of its own),
+    the videos drawn from ``worlds`` in turn."""
     video_ids = random.Random(f"{seed}/episodes/{split}/video-ids")
     written = 0
-    videos = questioned_videos(split, questions, seed, video_ids, taken, per_video, "episodes/", short_share)
+    videos = questioned_videos(split, questions, seed, video_ids, taken, per_video, "episodes/", short_share, worlds)
     for index, (video, records, rng) in enumerate(videos):
         support = {item: (rng.choice(SUPPORT), station[0]) for station in video.stations for item in station[1:]}
         perception = random.Random(f"{seed}/episodes/{split}/perceived/{index}")
@@ -174,21 +191,29 @@ def write_episode_sample(
     taken: set[str] | None = None,
     short_share: float = 0.0,
     perceived_share: float = 0.0,
+    worlds: dict[str, Sequence[World]] | None = None,
 ) -> dict[str, int]:
     """Writes ``{split}.jsonl`` into ``out`` (replaced atomically) for ``split_sizes`` (``train`` /
-    ``test`` -> questions); ``taken``: video ids other datasets of the sample use, never drawn; a
-    ``short_share`` of the episodes short, a ``perceived_share`` in perception's wording. Returns
-    the questions written per split."""
-    unknown = set(split_sizes) - set(SPLITS)
+    ``test``, or a split of ``worlds`` -> questions); ``taken``: video ids other datasets of the
+    sample use, never drawn; a ``short_share`` of the episodes short, a ``perceived_share`` in
+    perception's wording; ``worlds``: further splits, each drawn from worlds of its own in turn
+    (the new rooms of ``test_novel_rooms``), not the household. Returns the questions written per
+    split."""
+    worlds = {} if worlds is None else worlds
+    unknown = set(split_sizes) - set(SPLITS) - set(worlds)
     if unknown:
-        raise ValueError(f"the episode sample has the splits {', '.join(SPLITS)}, not {', '.join(sorted(unknown))}")
+        known = ", ".join([*SPLITS, *worlds])
+        raise ValueError(f"the episode sample has the splits {known}, not {', '.join(sorted(unknown))}")
+    classes = {split: tuple(Classes.of(world) for world in split_worlds) for split, split_worlds in worlds.items()}
     taken = set() if taken is None else taken
     written = {}
     with atomic_dir(out) as tmp:
         for split, n in split_sizes.items():
             with open(tmp / f"{split}.jsonl", "w", encoding="utf-8") as handle:
                 written[split] = 0
-                for episode in episodes(split, n, per_video, seed, taken, short_share, perceived_share):
+                split_worlds = classes.get(split, (HOUSEHOLD_CLASSES,))
+                shares = short_share, perceived_share
+                for episode in episodes(split, n, per_video, seed, taken, *shares, split_worlds):
                     handle.write(json.dumps(episode) + "\n")
                     written[split] += len(episode["qa"])
     return written

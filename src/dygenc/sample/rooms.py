@@ -12,23 +12,24 @@ before the split is asked.
 
 from __future__ import annotations
 
-from dygenc.sample.world import CONTACT, VERB_FORMS, VERB_OBJECTS, World
+from dygenc.sample.world import CONTACT, HOUSEHOLD, VERB_FORMS, VERB_OBJECTS, World
 
 SPLIT = "test_novel_rooms"
 
-# verb -> (base, past, participle, action-class phrase), the person's contact relation while it lasts
+# verb -> (base, past, participle, action-class phrase), its gerund, the person's contact relation while it lasts
 ROOM_VERBS = {
-    "water": (("water", "watered", "watered", "water a {}"), "in_front_of"),
-    "plug in": (("plug in", "plugged in", "plugged in", "plug in a {}"), "touching"),
-    "empty": (("empty", "emptied", "emptied", "empty a {}"), "holding"),
-    "fill": (("fill", "filled", "filled", "fill a {}"), "holding"),
-    "load": (("load", "loaded", "loaded", "load a {}"), "touching"),
-    "repair": (("repair", "repaired", "repaired", "repair a {}"), "touching"),
-    "hang up": (("hang up", "hung up", "hung up", "hang up a {}"), "holding"),
-    "push": (("push", "pushed", "pushed", "push a {} somewhere"), "holding"),
-    "trim": (("trim", "trimmed", "trimmed", "trim a {}"), "touching"),
-    "inflate": (("inflate", "inflated", "inflated", "inflate a {}"), "touching"),
+    "water": (("water", "watered", "watered", "water a {}"), "watering", "in_front_of"),
+    "plug in": (("plug in", "plugged in", "plugged in", "plug in a {}"), "plugging in", "touching"),
+    "empty": (("empty", "emptied", "emptied", "empty a {}"), "emptying", "holding"),
+    "fill": (("fill", "filled", "filled", "fill a {}"), "filling", "holding"),
+    "load": (("load", "loaded", "loaded", "load a {}"), "loading", "touching"),
+    "repair": (("repair", "repaired", "repaired", "repair a {}"), "repairing", "touching"),
+    "hang up": (("hang up", "hung up", "hung up", "hang up a {}"), "hanging up", "holding"),
+    "push": (("push", "pushed", "pushed", "push a {} somewhere"), "pushing", "holding"),
+    "trim": (("trim", "trimmed", "trimmed", "trim a {}"), "trimming", "touching"),
+    "inflate": (("inflate", "inflated", "inflated", "inflate a {}"), "inflating", "touching"),
 }
+SEPARABLE = ("plug in", "hang up")  # "plug it in", "hang it up"
 # room -> (fixtures, portable things) of its own
 ROOMS = {
     "garage": (
@@ -86,8 +87,9 @@ def room_world(room: str) -> World:
     own_fixtures, own_portable = ROOMS[room]
     fixtures, portable = own_fixtures + KNOWN_FIXTURES, own_portable + KNOWN_PORTABLE
     present = set(fixtures + portable)
-    forms = dict(VERB_FORMS) | {verb: forms for verb, (forms, _) in ROOM_VERBS.items()}
-    contact = dict(CONTACT) | {verb: relation for verb, (_, relation) in ROOM_VERBS.items()}
+    forms = dict(VERB_FORMS) | {verb: forms for verb, (forms, _, _) in ROOM_VERBS.items()}
+    gerunds = dict(HOUSEHOLD.gerunds) | {verb: gerund for verb, (_, gerund, _) in ROOM_VERBS.items()}
+    contact = dict(CONTACT) | {verb: relation for verb, (_, _, relation) in ROOM_VERBS.items()}
     verb_objects = {}
     for verb in forms:
         objects = tuple(o for o in VERB_OBJECTS.get(verb, ()) + AFFORDANCES.get(verb, ()) if o in present)
@@ -100,8 +102,10 @@ def room_world(room: str) -> World:
         verb_forms=verbs,
         verb_objects=verb_objects,
         contact={verb: contact[verb] for verb in verbs},
+        gerunds={verb: gerunds[verb] for verb in verbs},
         stations=(3, 5),
         items=(4, 8),
+        separable=tuple(v for v in HOUSEHOLD.separable + SEPARABLE if v in verbs),
     )
 
 

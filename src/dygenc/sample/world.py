@@ -252,17 +252,19 @@ class Action:
 @dataclass(frozen=True)
 class World:
     """A vocabulary of places and what can be done there: fixtures (where stations are), portable
-    items (spread over the stations), each verb's forms, the objects it acts on and the person's
-    contact relation while it lasts. Scenes, frames and both datasets' question families are built
-    on any world; the sample's own is :data:`HOUSEHOLD`."""
+    items (spread over the stations), each verb's forms and gerund, the objects it acts on and the
+    person's contact relation while it lasts. Scenes, frames and both datasets' question families
+    are built on any world; the sample's own is :data:`HOUSEHOLD`."""
 
     fixtures: tuple[str, ...]
     portable: tuple[str, ...]
     verb_forms: dict[str, tuple[str, str, str, str]]
     verb_objects: dict[str, tuple[str, ...]]
     contact: dict[str, str]
+    gerunds: dict[str, str]
     stations: tuple[int, int] = (2, 4)  # fixtures per scene
     items: tuple[int, int] = (3, 6)  # portable items per scene
+    separable: tuple[str, ...] = ()  # verbs whose particle follows their object: "put it down", "turn it on"
 
     @property
     def verbs(self) -> tuple[str, ...]:
@@ -283,8 +285,16 @@ class World:
     def action(self, verb: str, obj: str) -> Action:
         return Action(verb, obj, self.verb_forms[verb])
 
+    def it_phrase(self, verb: str) -> str:
+        """The verb's base form acting on "it": "open it", "sit on it", "put it down"."""
+        base = self.verb_forms[verb][0]
+        if verb in self.separable:
+            head, particle = base.rsplit(" ", 1)
+            return f"{head} it {particle}"
+        return f"{base} it"
 
-HOUSEHOLD = World(FIXTURES, PORTABLE, VERB_FORMS, VERB_OBJECTS, CONTACT)
+
+HOUSEHOLD = World(FIXTURES, PORTABLE, VERB_FORMS, VERB_OBJECTS, CONTACT, GERUND, separable=("put", "tidy", "turn"))
 ACTIONS = HOUSEHOLD.actions
 OBJECT_VERBS = HOUSEHOLD.object_verbs
 
