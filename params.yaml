@@ -8,7 +8,7 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
   train_questions: 8000
   val_questions: 400            # early stopping, the best checkpoint, the champion gate, every tuning choice
   test_questions: 400           # the reported figures: never used to choose anything
-  novel_questions: 200          # each open-vocabulary split (test_ / val_novel_objects, test_ / val_novel_verbs, test_novel_rooms; 0: none)
+  novel_questions: 200          # each open-vocabulary split (test_ / val_novel_objects, test_ / val_novel_verbs; test_novel_rooms twice: in STAR's forms and in AGQA's families over episodes; 0: none)
   questions_per_type: 2         # at most this many questions of each type per episode
   agqa_train_questions: 4000    # AGQA-format questions over the same world, in data/agqa (0: none)
   agqa_test_questions: 400
@@ -38,7 +38,7 @@ prepare:
       splits: {train: train, val: train, test_agqa: test, test_novel_phrasing: novel_phrasing}
     episodes:
       dataset: episodes
-      splits: {train: train, val: train, test_episodes: test}
+      splits: {train: train, val: train, test_episodes: test, test_novel_rooms: test_novel_rooms}
   val_fraction: 0.1             # where val and train read one raw split: the share of its videos val takes
   max_graphs: 60                # questions with more unique graphs are dropped from the capped splits (the paper's cap)
   capped_splits: [train, val]

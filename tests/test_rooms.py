@@ -2,12 +2,14 @@
 episodes mix unknown verbs, unknown objects and household things."""
 
 import ast
+import json
 import random
 import re
 from collections import Counter
 from pathlib import Path
 
 from dygenc.sample import rooms
+from dygenc.sample.episodes import write_episode_sample
 from dygenc.sample.star import (
     NOVEL_OBJECTS,
     NOVEL_VERB_FORMS,
@@ -84,3 +86,31 @@ def test_a_rooms_split_mixes_unknown_verbs_unknown_objects_and_household_things(
     for r in records:  # every answer is one of its choices, and the episode's frames name each object answer
         choices = [c["choice"] for c in r["choices"]]
         assert r["answer"] in choices and len(set(choices)) == 4
+
+
+def test_the_rooms_are_asked_in_agqas_families_over_episodes_too(tmp_path):
+    """The episode writer's rooms split: AGQA's families over the rooms' scenes, their things named
+    in the graphs, the questions and the answers, household verbs beside the rooms' own."""
+    written = write_episode_sample(tmp_path, 7, {rooms.SPLIT: 160}, 8, worlds={rooms.SPLIT: rooms.NOVEL_ROOMS})
+    assert written == {rooms.SPLIT: 160}
+    episodes = [json.loads(line) for line in (tmp_path / f"{rooms.SPLIT}.jsonl").open(encoding="utf-8")]
+    questions = [q for e in episodes for q in e["qa"]]
+    structural = Counter(c for q in questions for c in q["categories"]["structural"])
+    assert set(structural) == {"verify", "query", "choose", "compare", "logic"}
+    labels = {n["label"] for e in episodes for f in e["frames"] for n in f["nodes"]}
+    assert len(labels & ROOM_OBJECTS) >= 20 and labels & set(OBJECTS)  # the rooms' things and household ones
+    edges = {edge["label"] for e in episodes for f in e["frames"] for edge in f["edges"]}
+    assert len(edges & set(rooms.ROOM_VERBS)) >= 5 and edges & set(VERB_FORMS)
+    gerunds = {gerund for _, gerund, _ in rooms.ROOM_VERBS.values()}
+    assert any(g in q["question"] for q in questions for g in gerunds)  # "before watering the hedge"
+    assert any(o in q["answer"] for q in questions for o in ROOM_OBJECTS)
+    assert {q["answer"] for q in questions} >= {"Yes", "No"}
+    # a separable particle verb acts on "it" with its particle after: "... or plug it in?"
+    assert all(" plug in it" not in q["question"] and " hang up it" not in q["question"] for q in questions)
+
+
+def test_a_rooms_particle_verb_takes_it_between():
+    world = next(w for w in rooms.NOVEL_ROOMS if "plug in" in w.verbs)
+    assert world.it_phrase("plug in") == "plug it in"
+    assert world.it_phrase("put") == "put it down"
+    assert world.it_phrase("water" if "water" in world.verbs else "repair") in ("water it", "repair it")

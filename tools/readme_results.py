@@ -18,12 +18,15 @@ BEGIN = "<!-- results: written by tools/readme_results.py from metrics/summary.j
 END = "<!-- end of results -->"
 AGQA_BEGIN = "<!-- AGQA results: written by tools/readme_results.py from metrics/eval.json -->"
 AGQA_END = "<!-- end of AGQA results -->"
-# the headline's keys (and AGQA's novel compositions, from eval.json), in the order the table shows them
+# the headline's keys (and AGQA's novel compositions and the new rooms per family, from eval.json), in the order
+# the table shows them
 FIGURES = {
     "accuracy": "accuracy (open-ended answers, the benchmarks' rule)",
     "mc_acc": "multiple-choice accuracy (four choices)",
     "shuffled": "accuracy when each question gets another episode's graphs",
     "rooms": "accuracy in rooms the household never has, its objects and verbs unseen (`test_novel_rooms`)",
+    "rooms_star": "the new rooms, questions in STAR's four forms (multiple choice as well)",
+    "rooms_agqa": "the new rooms, questions in AGQA's families (yes / no, before / after, first / last ...)",
     "novel_obj": "accuracy on objects no training episode has, household episodes relabelled (`test_novel_objects`)",
     "novel_verb": "accuracy on verbs no training episode has, household episodes relabelled (`test_novel_verbs`)",
     "agqa": "AGQA-format questions (`test_agqa`): accuracy",
@@ -67,6 +70,9 @@ def table(summary: dict, evaluation: dict) -> str:
     novel_comp = evaluation.get("test_agqa", {}).get("by_type", {}).get("accuracy", {}).get("novel_comp", {})
     if "novel composition" in novel_comp:  # too few questions for the headline: eval.json has it
         figures["agqa_comp"] = novel_comp["novel composition"]
+    rooms = evaluation.get("test_novel_rooms", {}).get("by_type", {}).get("accuracy", {})
+    if "agqa" in rooms:  # the new rooms asked in STAR's forms and in AGQA's families (eval.json too)
+        figures |= {"rooms_star": rooms["star"]["Average"], "rooms_agqa": rooms["agqa"]["all"]}
     rows += [(name, f"{figures[key]:.3f}") for key, name in FIGURES.items() if key in figures and key != "accuracy"]
     rows.append(("the graphs' LLM input against the same graphs as text", f"{reported['compression']:.3f}x"))
     rows += [(name, f"{summary[key]:.0f} s") for key, name in TIMES.items() if key in summary]
@@ -80,9 +86,11 @@ def agqa_table(evaluation: dict) -> str:
         ("test_agqa", "this demo, `test_agqa`"),
         ("test_novel_phrasing", "this demo, `test_novel_phrasing`"),
         ("test_episodes", "this demo, `test_episodes`"),
+        ("test_novel_rooms", "this demo, `test_novel_rooms` (its AGQA families)"),
     ):
-        if split in evaluation:
-            by_type = evaluation[split]["by_type"]["accuracy"]
+        by_type = evaluation.get(split, {}).get("by_type", {}).get("accuracy", {})
+        by_type = by_type.get("agqa", by_type)  # a split that mixes STAR's forms and AGQA's families
+        if "global" in by_type:
             values = {**by_type["global"], **by_type["ans_type"], "all": by_type["all"]}
             rows.append((name, [f"{values[c]:.2f}" if c in values else "–" for c in AGQA_COLUMNS]))
     header = ["", *AGQA_COLUMNS.values()]

@@ -1,6 +1,7 @@
 """``dygenc sample DIR``: the embedded sample (``make sample`` runs it): STAR-format questions in
 ``DIR``, AGQA-format questions over the same world in ``DIR/agqa`` and AGQA's question families over
-episodes in the robot's format in ``DIR/episodes``; or data in AGQA 2.0's layout
+episodes in the robot's format in ``DIR/episodes`` (the new rooms of ``test_novel_rooms`` asked in
+both: STAR's forms in ``DIR``, AGQA's families in ``DIR/episodes``); or data in AGQA 2.0's layout
 alone, at any size and AGQA's density of questions per video (``--format agqa``)."""
 
 from __future__ import annotations
@@ -79,10 +80,14 @@ def main(args: argparse.Namespace, params: Params) -> None:
             )
             report(mixed, args.dir / "agqa")
         episodes = {"train": cfg.episode_train_questions, "test": cfg.episode_test_questions}
+        if rooms.SPLIT in sizes:  # the new rooms asked in AGQA's families too
+            episodes[rooms.SPLIT] = sizes[rooms.SPLIT]
         if any(episodes.values()):
             from dygenc.sample.episodes import write_episode_sample
 
             out = args.dir / "episodes"
             shares = cfg.episode_short_share, cfg.episode_perceived_share
-            report(write_episode_sample(out, cfg.seed, episodes, cfg.agqa_questions_per_video, taken, *shares), out)
+            per_video = cfg.agqa_questions_per_video
+            written_episodes = write_episode_sample(out, cfg.seed, episodes, per_video, taken, *shares, worlds)
+            report(written_episodes, out)
     report(written, args.dir)
