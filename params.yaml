@@ -135,6 +135,7 @@ grounding:                      # answering: the answer mapped onto its episode'
   pointer_weight: 3.0           # the graph path's node attention beside text similarity in choosing that label (0: text alone)
   actions: true                 # an answer's verb that no action of the episode has takes the action on its node's edge (false: the object alone)
   absent_labels: true           # an answer naming a training label that neither its episode nor its question has takes an episode label however unlike (false: only above min_similarity)
+  copy_weight: 0.0              # decoding: each next token's probability mixed with a copy of the episode's labels, weighted by the graph path's node attention, with this weight (0: the LLM's alone)
 
 translation:                    # answering: labels no training episode has renamed to training labels, and back in the answer
   objects: true                 # unseen node labels (false: the paper)

@@ -13,7 +13,12 @@ without the shuffled counterfactual. (The in-vocabulary splits have nothing to t
 - ``translation by cosine + pointer + action``: both, the training label chosen by the text
   encoder's cosine alone (``translation.context_weight`` 0);
 - ``... absent labels by similarity``: the demo's settings but ``grounding.absent_labels`` off (an
-  answer naming a training label its episode lacks is grounded only above ``min_similarity``).
+  answer naming a training label its episode lacks is grounded only above ``min_similarity``);
+- ``... copy w``: the demo's settings with a copy of the episode's labels in decoding at
+  ``grounding.copy_weight`` w (:class:`~dygenc.model.llm.CopyPrior`).
+
+A split that mixes STAR's forms and AGQA's families (``test_novel_rooms``) also reports each half's
+accuracy (``star_accuracy``, ``agqa_accuracy``).
 
 Also times the translation itself (the demo's settings, every question of a split one by one, after
 the rows have warmed the embedding cache): what it adds to answering a question. Prints a table and
@@ -32,7 +37,7 @@ from dataclasses import replace
 from dygenc.answering import Answerer, AnswerSettings
 from dygenc.data.embeddings import LabelTable
 from dygenc.data.shards import QuestionStream
-from dygenc.evaluation.metrics import metric_means
+from dygenc.evaluation.metrics import mean_of, metric_means
 from dygenc.evaluation.passes import predictions
 from dygenc.io import write_json
 from dygenc.params import load_params
@@ -49,6 +54,9 @@ ROWS = {
     "translation + pointer + action": ({}, BOTH),
     "translation by cosine + pointer + action": ({}, {**BOTH, "context_weight": 0.0}),
     "translation + pointer + action, absent labels by similarity": ({"absent_labels": False}, BOTH),
+    "translation + pointer + action, copy 0.3": ({"copy_weight": 0.3}, BOTH),
+    "translation + pointer + action, copy 0.6": ({"copy_weight": 0.6}, BOTH),
+    "translation + pointer + action, copy 0.9": ({"copy_weight": 0.9}, BOTH),
 }
 
 
@@ -87,6 +95,11 @@ def main() -> None:
                 "multiple_choice_accuracy": means["multiple_choice_accuracy"],
                 "translated": sum(r["translated"] for r in records) / len(records),
             }
+            halves = {"star": [], "agqa": []}
+            for r in records:
+                halves["agqa" if (r.get("categories") or {}).get("global") else "star"].append(r)
+            if all(halves.values()):
+                result[name][split] |= {f"{half}_accuracy": mean_of(rs) for half, rs in halves.items()}
         print(f"{name:<60}" + "".join(f"{result[name][s]['accuracy']:>20.3f}" for s in splits), flush=True)
     print(f"{'(multiple choice)':<60}" + "".join(f"{s:>20}" for s in splits))
     for name, by_split in result.items():

@@ -228,6 +228,8 @@ def test_bad_params_are_refused_with_the_valid_choices(tmp_path, capsys):
     assert "it needs model.gnn.pooling='question', got 'max'" in capsys.readouterr().err
     assert main(["--params", str(PROJECT_PARAMS), "train", "-S", "runtime.deterministic=always", *argv[3:]]) == 2
     assert "runtime.deterministic must be true, false or warn, got 'always'" in capsys.readouterr().err
+    assert main(["--params", str(PROJECT_PARAMS), "train", "-S", "grounding.copy_weight=1.0", *argv[3:]]) == 2
+    assert "grounding.copy_weight must be within [0, 1), got 1.0" in capsys.readouterr().err
 
 
 def test_params_yaml_is_the_one_source_of_defaults(tmp_path, capsys):

@@ -37,7 +37,9 @@ RELATIONS = ["near", "holding"]
 def test_an_answer_outside_the_episode_is_mapped_to_its_nearest_label(embedder):
     grounder = Grounder(
         embedder,
-        GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True, absent_labels=True),
+        GroundingParams(
+            enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True, absent_labels=True, copy_weight=0.0
+        ),
         RELATIONS,
     )
     labels = ["washcloth", "screwdriver", "whiteboard"]
@@ -52,7 +54,9 @@ def test_an_answer_outside_the_episode_is_mapped_to_its_nearest_label(embedder):
     # below the threshold the answer stays as generated
     strict = Grounder(
         embedder,
-        GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=0.0, actions=True, absent_labels=True),
+        GroundingParams(
+            enabled=True, min_similarity=0.99, pointer_weight=0.0, actions=True, absent_labels=True, copy_weight=0.0
+        ),
         RELATIONS,
     )
     assert strict.ground_object(answers[4], far) == "The galaxy."
@@ -64,7 +68,9 @@ def test_a_training_label_the_episode_lacks_is_always_grounded(embedder):
     generated, unless the model was trained on *light* (a word of its own world, so not an answer
     about this one) and the question does not name it; with absent_labels off it stays again."""
     labels = ["watering can", "flower bed", "rake"]
-    params = GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=0.0, actions=True, absent_labels=True)
+    params = GroundingParams(
+        enabled=True, min_similarity=0.99, pointer_weight=0.0, actions=True, absent_labels=True, copy_weight=0.0
+    )
     untrained = Grounder(embedder, params, RELATIONS)
     trained = Grounder(embedder, params, RELATIONS, training_labels=["light", "cup"])
     off = Grounder(embedder, dataclasses.replace(params, absent_labels=False), RELATIONS, training_labels=["light"])
@@ -86,7 +92,7 @@ def test_a_located_match_names_the_frames_and_node_ids(embedder):
         Frame("000020", 1.0, Graph(("person", "stove", "kettle"), ((2, 1, "on"),))),
         Frame("000030", 2.0, Graph(("person", "stove"), ())),
     ]
-    (match,) = Grounder(embedder, GroundingParams(True, 0.3, 0.0, True, True), RELATIONS).match(
+    (match,) = Grounder(embedder, GroundingParams(True, 0.3, 0.0, True, True, 0.0), RELATIONS).match(
         ["The teapot."], [episode_labels(frames)]
     )
     located = match.located(frames)
@@ -101,12 +107,16 @@ def test_the_graph_paths_pointer_chooses_the_label_its_attention_found(embedder)
     attention = [LabelAttention({"washcloth": {0: 0.1}, "screwdriver": {0: 0.4, 1: 0.2}, "whiteboard": {1: 0.05}})]
     text_only = Grounder(
         embedder,
-        GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True, absent_labels=True),
+        GroundingParams(
+            enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True, absent_labels=True, copy_weight=0.0
+        ),
         RELATIONS,
     )
     pointer = Grounder(
         embedder,
-        GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=10.0, actions=True, absent_labels=True),
+        GroundingParams(
+            enabled=True, min_similarity=0.3, pointer_weight=10.0, actions=True, absent_labels=True, copy_weight=0.0
+        ),
         RELATIONS,
     )
     (plain,) = text_only.match(["took towel"], [labels], attention)
@@ -117,7 +127,9 @@ def test_the_graph_paths_pointer_chooses_the_label_its_attention_found(embedder)
     assert pointed.similarity < plain.similarity and pointed.closest == pytest.approx(plain.similarity)
     strict = Grounder(
         embedder,
-        GroundingParams(enabled=True, min_similarity=0.99, pointer_weight=10.0, actions=True, absent_labels=True),
+        GroundingParams(
+            enabled=True, min_similarity=0.99, pointer_weight=10.0, actions=True, absent_labels=True, copy_weight=0.0
+        ),
         RELATIONS,
     )
     (far,) = strict.match(["The galaxy."], [labels], attention)
@@ -162,7 +174,7 @@ def test_an_answers_verb_that_no_action_of_the_episode_has_takes_the_action_on_i
     the verb becomes the action on the edge to the node the answer names, inflected alike, from the
     frame the pointer weighs most for that node (the latest without it); a verb the episode has, an
     answer without a verb and a node without actions stay as they are."""
-    grounder = Grounder(embedder, GroundingParams(True, 0.3, 1.0, True, True), relations=RELATIONS)
+    grounder = Grounder(embedder, GroundingParams(True, 0.3, 1.0, True, True, 0.0), relations=RELATIONS)
     answers = ["Held the pillow.", "tidied up pillow", "Turned on the lamp.", "Cut the pillow.", "The pillow."]
     labels = [episode_labels(ACTION_FRAMES)] * len(answers)
     matches = grounder.match(answers, labels)
@@ -182,7 +194,7 @@ def test_an_answers_verb_that_no_action_of_the_episode_has_takes_the_action_on_i
     assert grounded[2].action.located(ACTION_FRAMES) == {"label": "switch on", "frame_id": "30"}
     assert grounded[3].action is None and grounded[4].action is None
     # off, answers keep their verbs
-    off = Grounder(embedder, GroundingParams(True, 0.3, 1.0, False, True), relations=RELATIONS)
+    off = Grounder(embedder, GroundingParams(True, 0.3, 1.0, False, True, 0.0), relations=RELATIONS)
     kept = off.ground(answers[0], matches[0], ACTION_FRAMES)
     assert (kept.grounded, kept.action) == ("Held the pillow.", None)
     # a node with no action edge (the lamp is only near in frame 10) keeps the verb
@@ -195,7 +207,9 @@ def test_an_answers_verb_that_no_action_of_the_episode_has_takes_the_action_on_i
 def test_an_answer_training_gave_without_a_label_is_never_grounded(embedder):
     """*before* is 0.33 from *book* by cosine, past the gate: a model whose training answered
     *before* without naming a label keeps it, and still grounds an answer naming an object."""
-    params = GroundingParams(enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True, absent_labels=True)
+    params = GroundingParams(
+        enabled=True, min_similarity=0.3, pointer_weight=0.0, actions=True, absent_labels=True, copy_weight=0.0
+    )
     labels = [["book", "food"]] * 2
     plain = Grounder(embedder, params, RELATIONS)
     known = Grounder.for_model(
@@ -224,7 +238,7 @@ def test_a_grounded_verb_takes_its_training_particle_and_the_answer_keeps_its_ar
         Frame("2", 1.0, Graph(("person", "cup/glass/bottle", "phone/camera"), ((0, 1, "drink"), (0, 2, "near")))),
     ]
     phrases = ["sat on", "putting down a", "put down", "drank from", "drinking from a", "took", "watching a"]
-    params = GroundingParams(True, 0.3, 0.0, True, True)
+    params = GroundingParams(True, 0.3, 0.0, True, True, 0.0)
     grounder = Grounder(embedder, params, RELATIONS, answer_phrases=phrases)
     answers = [
         "lay on sofa/couch",

@@ -554,6 +554,55 @@ def test_merged_greedy_loop_answers_token_for_token_as_generate(data, tmp_path, 
         assert len(calls) == 1, attention  # the prompt's forward verified the whole drafted answer
 
 
+def test_a_copy_prior_deals_the_llms_label_probability_out_by_the_pointer():
+    """Of the probability the LLM gives the tokens that start (or continue) a label, a share goes
+    to the labels by their weights; every other token keeps its probability."""
+    from dygenc.model.llm import CopyPrior
+
+    end = 19
+    labels = [[[5, 6, end], [9, 10, end]]]
+    inner = [[[15, 16, end], [9, 11, end]]]
+    prior = CopyPrior(labels, inner, [[0.8, 0.2]], 0.5)
+    logits = torch.randn(3, 20, generator=torch.Generator().manual_seed(0))
+    p = logits.softmax(-1)
+    mixed = prior.log_probs(logits, [0, 0, 0], [[], [5], [3]]).exp()
+    assert torch.allclose(mixed.sum(-1), torch.ones(3))
+    start = p[0, 5] + p[0, 9]  # the answer's first word: the opening forms start
+    assert torch.isclose(mixed[0, 5], 0.5 * p[0, 5] + 0.5 * start * 0.8)
+    assert torch.isclose(mixed[0, 9], 0.5 * p[0, 9] + 0.5 * start * 0.2)
+    others = [t for t in range(20) if t not in (5, 9)]
+    assert torch.allclose(mixed[0, others], p[0, others])
+    assert torch.allclose(mixed[1], p[1])  # one label being spelled: its next token alone, nothing to deal
+    start = p[2, 15] + p[2, 9]  # after another word: the inner forms start
+    assert torch.isclose(mixed[2, 15], 0.5 * p[2, 15] + 0.5 * start * 0.8)
+
+
+def test_a_copy_prior_decodes_the_same_on_both_paths_and_turns_a_label_into_the_pointers(data, tmp_path):
+    """The greedy loop (drafts verified under the prior) answers token for token as generate with
+    the copy logits processor; where the LLM starts a label, a heavy copy weight makes it start the
+    one the pointer weighs most."""
+    from dygenc.model.llm import CopyPrior
+
+    params = project_params(**TINY_MODEL, **{"model.llm": str(save_tiny_llm(tmp_path / "llm", 0.5))})
+    model, prompts = model_for(params, data)
+    _trained_looking(model)
+    save_model(tmp_path / "model", model, model_info(data))
+    reference, _, _ = load_model(tmp_path / "model", "eager", merge_lora=False)
+    batch = small_batch(data, reference, prompts, n=4)
+    stops = prompts.stop_ids
+    plain = reference.generate(batch, 8, stops, prompts.pad_id, loop=False).tolist()
+    # per row two labels: its own answer's first tokens (weighed little) and another (weighed most)
+    end = prompts.turn_end_ids[:1]
+    labels = [[[*row[:2], *end], [row[0] + 1, row[0] + 2, *end]] for row in plain]
+    prior = CopyPrior(labels, labels, [[0.1, 0.9]] * len(plain), 0.95)
+    want = reference.generate(batch, 8, stops, prompts.pad_id, loop=False, copy=prior)
+    assert [row[0] for row in want.tolist()] == [row[0] + 1 for row in plain]
+    fast, _, _ = load_model(tmp_path / "model", "eager", merge_lora=True)
+    assert torch.equal(fast.generate(batch, 8, stops, prompts.pad_id, copy=prior), want)
+    drafted = dataclasses.replace(batch, answer_drafts=[AnswerDrafts(rows, rows) for rows in labels])
+    assert torch.equal(fast.generate(drafted, 8, stops, prompts.pad_id, copy=prior), want)
+
+
 @pytest.mark.parametrize("attention", ["eager", "sdpa"])
 def test_choice_scores_from_the_prompt_cache_equal_a_forward_of_prompt_and_choice(data, tmp_path, attention):
     from dygenc.data.prompts import EncodedPrompt

@@ -260,7 +260,7 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
     settings = replace(
         AnswerSettings.from_params(params),
         grounding=GroundingParams(
-            enabled=True, min_similarity=-1.0, pointer_weight=0.0, actions=True, absent_labels=True
+            enabled=True, min_similarity=-1.0, pointer_weight=0.0, actions=True, absent_labels=True, copy_weight=0.0
         ),
         translation=TranslationParams(objects=False, actions=False, context_weight=0.0, choices=False),
     )
@@ -269,6 +269,23 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
     out = answerer.answer_episode(episode(), ["What was held?", "Which machine was switched on?"])
     assert [o["generated"] for o in out] == ["picked up the teapot", "turned on the coffee maker"]
     assert [o["answer"] for o in out] == ["picked up the kettle", "turned on the espresso machine"]
+
+
+def test_a_copy_of_the_labels_answers_alike_on_the_fast_and_the_reference_path(saved_model):
+    """The episode's labels and the pointer's weights reach decoding the same way on both paths."""
+    from dataclasses import replace
+
+    from dygenc.answering import Answerer, AnswerSettings
+
+    model_dir, params = saved_model
+    settings = AnswerSettings.from_params(params)
+    copying = replace(settings, grounding=replace(settings.grounding, copy_weight=0.95))
+    questions = ["What was held?", "Which machine was switched on?", "What did they open?"]
+    answers = []
+    for fast in (True, False):
+        answerer = Answerer(model_dir, copying, merge_lora=fast, greedy_loop=fast, drafts=fast)
+        answers.append([a["generated"] for a in answerer.answer_episode(episode(), questions)])
+    assert answers[0] == answers[1]
 
 
 def test_an_episode_of_unseen_labels_is_asked_in_training_labels_and_answered_in_its_own(saved_model):

@@ -29,7 +29,7 @@ from dygenc.errors import DataError, ParamsError
 from dygenc.grounding import ActionMatch, Grounder, LabelAttention, Match, named_label, node_attention_shares
 from dygenc.model.checkpoint import load_model
 from dygenc.model.dygenc import DyGEnc
-from dygenc.model.llm import Prefix
+from dygenc.model.llm import CopyPrior, Prefix
 from dygenc.params import GroundingParams, Params, RetrievalParams, TranslationParams, build_section
 from dygenc.precision import inference_autocast
 from dygenc.retrieval import retrieve
@@ -168,8 +168,10 @@ class Answerer:
         """One collated batch of translated questions answered, grounded and told back."""
         grounding_points = self.points and bool(self.settings.grounding.pointer_weight)
         choices_point = self.points and bool(choice_pointer_weight)
+        copies = bool(self.settings.grounding.copy_weight)
         with self.autocast():
-            shares = node_attention_shares(self.model, batch, samples) if grounding_points or choices_point else None
+            pointing = self.points and (grounding_points or choices_point or copies)
+            shares = node_attention_shares(self.model, batch, samples) if pointing else None
             soft = self.model.soft_tokens(batch)
             chosen, prefix = [None] * len(samples), None
             if choice_pointer_weight is not None:  # from a plain prefill, before decoding extends it
@@ -184,6 +186,7 @@ class Answerer:
                 soft,
                 loop=self.greedy_loop,
                 prefix=prefix if self.greedy_loop else None,
+                copy=self.copy_prior(samples, shares) if copies else None,
             )
             attended = self.attended_frames(batch, samples) if explain else [[] for _ in samples]
             anchors = self.anchor_frames(batch, samples) if explain else [[] for _ in samples]
@@ -211,6 +214,20 @@ class Answerer:
                 )
             )
         return out
+
+    def copy_prior(self, samples: Sequence[QuestionSample], shares: list[LabelAttention] | None) -> CopyPrior:
+        """What each answer may copy while it is decoded: its episode's labels, weighted by the
+        graph path's attention on them (``shares``; equal weights for a model that cannot point)."""
+        opening, inner, weights = [], [], []
+        for i, sample in enumerate(samples):
+            labels = episode_labels(sample.frames)
+            drafts = self.prompts.drafts(labels)
+            opening.append(drafts.opening)
+            inner.append(drafts.inner)
+            attention = [shares[i].share(label) for label in labels] if shares is not None else [1.0] * len(labels)
+            total = sum(attention)
+            weights.append([a / total if total > 0 else 1 / len(labels) for a in attention])
+        return CopyPrior(opening, inner, weights, self.settings.grounding.copy_weight)
 
     def answer_episode(
         self,

@@ -148,6 +148,7 @@ class GroundingParams:
     pointer_weight: float
     actions: bool
     absent_labels: bool
+    copy_weight: float
 
 
 @dataclass
@@ -271,6 +272,8 @@ class Params:
                 )
         if self.runtime.deterministic not in (True, False, "warn"):
             raise ParamsError(f"runtime.deterministic must be true, false or warn, got {self.runtime.deterministic!r}")
+        if not 0.0 <= self.grounding.copy_weight < 1.0:
+            raise ParamsError(f"grounding.copy_weight must be within [0, 1), got {self.grounding.copy_weight}")
         for key in ("episode_short_share", "episode_perceived_share"):
             if not 0.0 <= getattr(self.sample, key) <= 1.0:
                 raise ParamsError(f"sample.{key} must be within [0, 1], got {getattr(self.sample, key)}")

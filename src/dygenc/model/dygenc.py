@@ -25,7 +25,14 @@ from dygenc.data.prompts import TokenBatch
 from dygenc.errors import ParamsError
 from dygenc.model.config import ModelConfig
 from dygenc.model.graph_encoder import GraphTransformer
-from dygenc.model.llm import Prefix, continuation_logprobs, greedy_decode, text_to_embedding_map
+from dygenc.model.llm import (
+    CopyLogitsProcessor,
+    CopyPrior,
+    Prefix,
+    continuation_logprobs,
+    greedy_decode,
+    text_to_embedding_map,
+)
 from dygenc.model.llm import prefill as prefill_llm
 from dygenc.model.projector import Projector
 from dygenc.model.qformer import QFormer
@@ -227,16 +234,20 @@ class DyGEnc(nn.Module):
         soft: Tensor | None = None,
         loop: bool = True,
         prefix: Prefix | None = None,
+        copy: CopyPrior | None = None,
     ) -> Tensor:
         """Greedy answers: generated token ids [B, <= max_new_tokens] for ``batch.prompt_tokens``, each
         row ending at its first stop token and ``pad_id`` after it. ``loop`` decodes with
         :func:`greedy_decode` (one forward per token over the KV cache, or several tokens per forward
         with ``batch.answer_drafts``), from ``prefix`` when the prompts were already run (which it
         extends); ``loop=False`` with Hugging Face ``generate``,
-        the reference it matches token for token, which runs the prompts itself."""
+        the reference it matches token for token, which runs the prompts itself. ``copy`` mixes a
+        copy distribution into each next token's (:class:`CopyPrior`), on either path."""
         if loop:
-            prefix = prefix or self.prefill(batch, soft, drafted=True)
-            return greedy_decode(self._base, prefix, max_new_tokens, stop_ids, pad_id, batch.answer_drafts)
+            prefix = prefix or self.prefill(batch, soft, drafted=copy is None)
+            return greedy_decode(self._base, prefix, max_new_tokens, stop_ids, pad_id, batch.answer_drafts, copy)
+        from transformers import LogitsProcessorList
+
         tokens = batch.prompt_tokens
         return self.llm.generate(
             inputs_embeds=self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft),
@@ -245,6 +256,7 @@ class DyGEnc(nn.Module):
             do_sample=False,
             eos_token_id=stop_ids,
             pad_token_id=pad_id,
+            logits_processor=LogitsProcessorList([CopyLogitsProcessor(copy)] if copy is not None else []),
         )
 
     # -- trained state ------------------------------------------------------------------------------

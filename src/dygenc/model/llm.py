@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -149,6 +150,70 @@ class Prefix:
     # drafted prompts (``prefill(..., drafts)``): per row the greedy tokens the prompt's forward already
     # verified; all but the last are in the cache
     accepted: list[list[int]] | None = None
+
+
+@dataclass
+class CopyPrior:
+    """A copy distribution over an episode's labels, as a pointer-generator has (See et al., 2017),
+    that decides which label an answer copies while the LLM decides whether it copies one: per row,
+    the token sequences its answer may copy (the labels, as :class:`AnswerDrafts` spell them:
+    ``opening`` at the answer's start, ``inner`` after a space) and each label's weight (the graph
+    path's attention on it).
+
+    q continues the labels the answer is spelling (it ends with a prefix of them), each by its
+    weight; where it spells none, q starts every label, each by its weight. Of the probability P
+    the LLM gives q's tokens together, a share ``weight`` is dealt out again by q:
+    ``p'(t) = (1 - weight) p(t) + weight P q(t)`` on q's tokens, ``p(t)`` elsewhere. So *yes*, a
+    verb or the end of the answer keeps the LLM's probability, and the node the graph path found
+    wins among the labels the LLM would start."""
+
+    opening: list[list[list[int]]]  # [row][label] token ids, the end-of-turn marker last
+    inner: list[list[list[int]]]
+    label_weights: list[list[float]]  # [row][label]
+    weight: float
+
+    def log_probs(self, logits: Tensor, rows: list[int], answers: list[list[int]]) -> Tensor:
+        """logits [N, V] of N positions, position n of row ``rows[n]`` following the answer tokens
+        ``answers[n]`` -> [N, V] the mixed distribution's log-probabilities."""
+        copy = torch.zeros(logits.shape, dtype=torch.float32)
+        for n, (row, answer) in enumerate(zip(rows, answers)):
+            going: dict[int, float] = defaultdict(float)
+            for sequences in (self.opening[row], self.inner[row]) if answer else (self.opening[row],):
+                for sequence, w in zip(sequences, self.label_weights[row]):
+                    spelled = _spelled(sequence, answer)
+                    if 0 < spelled < len(sequence):
+                        going[sequence[spelled]] += w
+            if not going:  # a label starts: the answer's first word, or a word after a space
+                for sequence, w in zip(self.inner[row] if answer else self.opening[row], self.label_weights[row]):
+                    going[sequence[0]] += w
+            total = sum(going.values())
+            for token, w in going.items():
+                copy[n, token] += w / total if total > 0 else 0.0
+        p = logits.float().softmax(-1)
+        copy = copy.to(logits.device)
+        on_labels = copy > 0
+        mass = (p * on_labels).sum(-1, keepdim=True)  # [N, 1] the LLM's probability of copying
+        return torch.log(torch.where(on_labels, (1 - self.weight) * p + self.weight * mass * copy, p))
+
+
+def _spelled(sequence: list[int], answer: list[int]) -> int:
+    """The length of the longest prefix of ``sequence`` that ``answer`` ends with (0: none)."""
+    for length in range(min(len(sequence), len(answer)), 0, -1):
+        if answer[-length:] == sequence[:length]:
+            return length
+    return 0
+
+
+class CopyLogitsProcessor:
+    """:class:`CopyPrior` as a Hugging Face logits processor: ``generate`` from ``inputs_embeds``
+    hands it the generated tokens alone."""
+
+    def __init__(self, prior: CopyPrior) -> None:
+        self.prior = prior
+
+    def __call__(self, input_ids: Tensor, scores: Tensor) -> Tensor:
+        rows = list(range(input_ids.shape[0]))
+        return self.prior.log_probs(scores, rows, input_ids.tolist()).to(scores.dtype)
 
 
 # tokens of drafts one forward verifies, shared by the batch's rows: at batch 1 on a CPU a forward
@@ -302,6 +367,15 @@ def _padded(sequences: list[list[int]], pad: int, device) -> tuple[Tensor, Tenso
     return ids, fed
 
 
+def _answers_after(trie: DraftTrie, width: int) -> list[list[int]]:
+    """The tokens each of ``width`` fed positions follows beyond the row's answer so far: none at the
+    root (position 0), node i's path at position i + 1, none at padding."""
+    paths: list[list[int]] = []
+    for token, parent in zip(trie.tokens, trie.parents):
+        paths.append((paths[parent] if parent >= 0 else []) + [token])
+    return [[], *paths, *[[] for _ in range(width - 1 - len(paths))]]
+
+
 def _depths(parents: list[list[int]], width: int, device) -> Tensor:
     """[B, W] each trie node's depth below the root (1 for its children), 0 at padding."""
     out = torch.zeros(len(parents), width, dtype=torch.long)
@@ -347,9 +421,11 @@ def greedy_decode(
     stop_ids: list[int],
     pad_id: int,
     drafts: list[AnswerDrafts] | None = None,
+    copy: CopyPrior | None = None,
 ) -> Tensor:
     """What ``llm.generate(inputs_embeds=..., do_sample=False)`` returns, without its per-token
-    machinery (logits processors, stopping criteria objects, input preparation).
+    machinery (logits processors, stopping criteria objects, input preparation); with ``copy``, what
+    it returns with a :class:`CopyLogitsProcessor` of it (the prefix then verified no drafts).
 
     ``drafts`` (per row, what the answer may copy: the episode's labels, the question's choices, the
     phrases answers put before a label) make each forward verify several tokens: a row's last token is fed with a trie of the
@@ -371,7 +447,10 @@ def greedy_decode(
     position = prefix.position[:, 0].tolist()  # of each row's last token in the cache
     out: list[list[int]] = [[] for _ in range(rows)]
     done = [False] * rows
-    accepted = prefix.accepted or [[t] for t in prefix.logits.argmax(-1).tolist()]
+    if copy is not None and prefix.accepted is not None:
+        raise ValueError("greedy_decode: a copy prior needs a prefix that verified no drafts")
+    first = prefix.logits if copy is None else copy.log_probs(prefix.logits, list(range(rows)), [[]] * rows)
+    accepted = prefix.accepted or [[t] for t in first.argmax(-1).tolist()]
     while True:
         for row, tokens in enumerate(accepted):
             for token in tokens if not done[row] else ():
@@ -403,7 +482,11 @@ def greedy_decode(
         hidden = llm.get_decoder()(
             input_ids=ids, attention_mask=attention, position_ids=positions, cache=cache, use_cache=True
         ).last_hidden_state  # [B, width, d]
-        greedy = llm.get_output_embeddings()(hidden.flatten(0, 1)).argmax(-1).view(rows, width).tolist()
+        logits = llm.get_output_embeddings()(hidden.flatten(0, 1))  # [B * width, V]
+        if copy is not None:
+            answers = [out[row] + path for row, trie in enumerate(tries) for path in _answers_after(trie, width)]
+            logits = copy.log_probs(logits, [row for row in range(rows) for _ in range(width)], answers)
+        greedy = logits.argmax(-1).view(rows, width).tolist()
         nodes_from = mask.shape[1] - width + 1  # the root (the row's last token) stays
         for row in range(rows):
             nodes, accepted[row] = _verify(tries[row], greedy[row][0], greedy[row][1:], mask[row, nodes_from:])
