@@ -252,11 +252,18 @@ def test_a_grounded_verb_takes_its_training_particle_and_the_answer_keeps_its_ar
     assert grounded[:3] == ["sat on sofa/couch", "putting down a food", "drank from cup/glass/bottle"]
     assert grounded[3] == "watching a phone/camera"  # "near" is a relation: the verb stays
     assert grounded[4] == "putting down some food"
-    # an "a" before a plural label becomes "some"; any other determiner stays as generated
-    (grocery, clothing) = grounder.match(["taking a grocery", "taking some clothing"], [["groceries", "clothes"]] * 2)
-    assert grounder.ground_object("taking a grocery", grocery) == "taking some groceries"
-    assert grounder.ground_object("taking some clothing", clothing) == "taking some clothes"
+    # the article before a replaced object agrees with its label: "some" before a plural, "a" else
+    replaced = ["taking a grocery", "taking some clothing", "putting down a clothing", "holding some boxes"]
+    matched = grounder.match(replaced, [["groceries", "clothes"]] * 3 + [["box with a lid"]])
+    grounded = [grounder.ground_object(a, m) for a, m in zip(replaced, matched)]
+    assert grounded == [
+        "taking some groceries",
+        "taking some clothes",
+        "putting down some clothes",
+        "holding a box with a lid",
+    ]
     assert names_plural("cup/glass/bottle") is False and names_plural("box with a lid") is False
+    assert names_plural("clothes") and names_plural("hands") and not names_plural("glass")
     # without the training phrases the generated particle goes, as it always did
     bare = Grounder(embedder, params, RELATIONS)
     assert bare.ground(answers[0], matches[0], frames).grounded == "sat sofa/couch"

@@ -36,7 +36,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from lemminflect import getAllLemmas
+from lemminflect import getAllLemmas, getInflection
 
 from dygenc.data.batch import Batch, slot_labels
 from dygenc.data.embeddings import Embedder
@@ -58,11 +58,14 @@ def object_slots(answer: str) -> list[tuple[str, str]]:
 
 
 def names_plural(label: str) -> bool:
-    """Whether a label's head noun is a regular plural (*groceries*, *hands*; not *clothes*, whose
-    only form it is): its last word before any *with ...*, of the last of its ``/`` alternatives."""
+    """Whether a label's head noun is a plural: a regular one (*groceries*, *hands*) or a noun whose
+    only form is its plural (*clothes*, *scissors*); the head is its last word before any
+    *with ...*, of the last of its ``/`` alternatives."""
     head = label.split(" with ")[0].split()[-1].split("/")[-1].lower() if label.strip() else ""
     lemmas = getAllLemmas(head, "NOUN").get("NOUN", ())
-    return bool(lemmas) and head not in lemmas
+    if not lemmas:
+        return False
+    return head not in lemmas or (head.endswith("s") and getInflection(head, "NNS") == (head,))
 
 
 def verb_particles(phrases: Iterable[str]) -> dict[str, str]:
@@ -268,16 +271,18 @@ class Grounder:
     def ground_object(self, answer: str, match: Match | None) -> str:
         """The answer with its object replaced by the matched label where the match is close enough,
         or names a training label absent from the episode (``grounding.absent_labels``; whether
-        grounding is on is the caller's choice), an *a* before it *some* where the label is plural;
-        else the answer as generated."""
+        grounding is on is the caller's choice), the article before it agreeing with the label (*a*
+        or *some* where the label is plural: *taking a grocery* -> *taking some groceries*, *holding
+        some groceries* -> *holding a box*); else the answer as generated."""
         if match is None or match.exact:
             return answer
         if match.closest < self.params.min_similarity and not match.absent:
             return answer
         end = "." if answer.rstrip().endswith(".") else ""
         before = match.before.split()
-        if before and before[-1].lower() in {"a", "an"} and names_plural(match.label):  # "taking a grocery"
-            before[-1] = "some"
+        if before and before[-1].lower() in {"a", "an", "some"}:
+            plural = names_plural(match.label)
+            before[-1] = "some" if plural else "a" if before[-1].lower() == "some" else before[-1]
         return " ".join([*before, match.label]) + end
 
     def ground_action(

@@ -143,10 +143,14 @@ class Translation:
         """An answer in training labels told in the episode's own: its objects renamed back, and a
         first word that is a form of a translated action's verb replaced by the episode's action
         (``label``, the training-side label the answer names, tells which final words are its
-        object)."""
+        object: a label of the episode's own that holds a renamed one, *canvas bag* beside a *bag* in
+        a binder's place, stays whole)."""
         if not self or not answer.strip():
             return answer
-        answer = rename_text(answer, {known: own for own, known in self.objects.items()})
+        back = {known: own for own, known in self.objects.items()}
+        if label is not None and label not in back:
+            back[label] = label
+        answer = rename_text(answer, back)
         lemmas = set(verb_lemmas(answer.split()[0]))
         action = next((own for own, known in self.actions.items() if known.split()[0] in lemmas), None)
         if action is None:
