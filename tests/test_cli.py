@@ -96,7 +96,9 @@ def test_prepare_writes_split_shards_and_stats(pipeline):
         and stats["test_agqa"]["questions"] == stats["test_episodes"]["questions"] == 16
     )
     assert stats["test_novel_objects"]["questions"] == stats["test_novel_verbs"]["questions"] == 8
-    assert stats["test_novel_rooms"]["questions"] == 8
+    # the new rooms in STAR's forms and in AGQA's families over episodes
+    assert stats["test_novel_rooms"]["source"] == "test_novel_rooms + episodes/test_novel_rooms"
+    assert stats["test_novel_rooms"]["questions"] == 8 + 8
     assert stats["test_novel_objects"]["max_graphs_cap"] is None  # test splits are never capped
     assert stats["train"]["duplicate_frames"] > 0 and stats["train"]["max_graphs_cap"] == 60
     assert stats["val"]["max_graphs_cap"] == 60 and stats["test"]["max_graphs_cap"] is None

@@ -139,9 +139,9 @@ def test_an_answer_in_training_labels_is_told_in_the_episodes_own():
     assert translation.restore("Took the book.", "book") == "Took the book."  # a known verb and object stay
     assert translation.restore("drank", None) == "sipped"
     # a label of the episode's own that holds a renamed label stays whole
-    beside = Translation({"binder": "bag"}, {})
+    beside = Translation({"tote": "bag"}, {})
     assert beside.restore("opening a canvas bag", "canvas bag") == "opening a canvas bag"
-    assert beside.restore("opening a bag", "bag") == "opening a binder"
+    assert beside.restore("opening a bag", "bag") == "opening a tote"
 
 
 def test_switched_off_it_leaves_the_episode_as_it_is(embedder):

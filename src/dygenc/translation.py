@@ -144,7 +144,7 @@ class Translation:
         first word that is a form of a translated action's verb replaced by the episode's action
         (``label``, the training-side label the answer names, tells which final words are its
         object: a label of the episode's own that holds a renamed one, *canvas bag* beside a *bag* in
-        a binder's place, stays whole)."""
+        a tote's place, stays whole)."""
         if not self or not answer.strip():
             return answer
         back = {known: own for own, known in self.objects.items()}
