@@ -37,7 +37,7 @@ from dataclasses import replace
 from dygenc.answering import Answerer, AnswerSettings
 from dygenc.data.embeddings import LabelTable
 from dygenc.data.shards import QuestionStream
-from dygenc.evaluation.metrics import mean_of, metric_means
+from dygenc.evaluation.metrics import accuracy_by_type, metric_means
 from dygenc.evaluation.passes import predictions
 from dygenc.io import write_json
 from dygenc.params import load_params
@@ -95,11 +95,10 @@ def main() -> None:
                 "multiple_choice_accuracy": means["multiple_choice_accuracy"],
                 "translated": sum(r["translated"] for r in records) / len(records),
             }
-            halves = {"star": [], "agqa": []}
-            for r in records:
-                halves["agqa" if (r.get("categories") or {}).get("global") else "star"].append(r)
-            if all(halves.values()):
-                result[name][split] |= {f"{half}_accuracy": mean_of(rs) for half, rs in halves.items()}
+            by_type = accuracy_by_type(records)
+            if "agqa" in by_type:  # a split of both families: each half's own table
+                star, agqa = by_type["star"]["Average"], by_type["agqa"]["all"]
+                result[name][split] |= {"star_accuracy": star, "agqa_accuracy": agqa}
         print(f"{name:<60}" + "".join(f"{result[name][s]['accuracy']:>20.3f}" for s in splits), flush=True)
     print(f"{'(multiple choice)':<60}" + "".join(f"{s:>20}" for s in splits))
     for name, by_split in result.items():

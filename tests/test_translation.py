@@ -100,6 +100,7 @@ def test_a_translated_question_is_asked_in_training_labels_whole(embedder):
     assert asked.question.choices == ["Drank from the cup.", "Washed the book."]
     assert sample.question.question.endswith("wiped the whiteboard?")  # the episode's own is untouched
     assert translation.label("cup") == "mug" and translation.label("book") == "book"
+    assert translation.kept == {"book"}  # the episode's labels left as they are
     assert translation.action("wash") == "wipe" and translation.action("take") == "take"
 
 
@@ -139,7 +140,7 @@ def test_an_answer_in_training_labels_is_told_in_the_episodes_own():
     assert translation.restore("Took the book.", "book") == "Took the book."  # a known verb and object stay
     assert translation.restore("drank", None) == "sipped"
     # a label of the episode's own that holds a renamed label stays whole
-    beside = Translation({"tote": "bag"}, {})
+    beside = Translation({"tote": "bag"}, {}, kept=frozenset({"canvas bag"}))
     assert beside.restore("opening a canvas bag", "canvas bag") == "opening a canvas bag"
     assert beside.restore("opening a bag", "bag") == "opening a tote"
 

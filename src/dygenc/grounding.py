@@ -281,8 +281,10 @@ class Grounder:
         end = "." if answer.rstrip().endswith(".") else ""
         before = match.before.split()
         if before and before[-1].lower() in {"a", "an", "some"}:
-            plural = names_plural(match.label)
-            before[-1] = "some" if plural else "a" if before[-1].lower() == "some" else before[-1]
+            if names_plural(match.label):
+                before[-1] = "some"
+            elif before[-1].lower() == "some":
+                before[-1] = "a"
         return " ".join([*before, match.label]) + end
 
     def ground_action(

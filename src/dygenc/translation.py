@@ -108,12 +108,13 @@ class Translation:
     """One episode's renaming into the training vocabulary: unseen node label -> training label
     (``objects``), unseen action -> training action (``actions``); and for its choices alone, the
     unseen objects and verbs they name that the episode does not have (``choice_objects``,
-    ``choice_actions``)."""
+    ``choice_actions``); ``kept``: the episode's labels it leaves as they are."""
 
     objects: dict[str, str]
     actions: dict[str, str]
     choice_objects: dict[str, str] = field(default_factory=dict)
     choice_actions: dict[str, str] = field(default_factory=dict)
+    kept: frozenset[str] = frozenset()
 
     def __bool__(self) -> bool:
         return bool(self.objects or self.actions or self.choice_objects or self.choice_actions)
@@ -143,13 +144,11 @@ class Translation:
         """An answer in training labels told in the episode's own: its objects renamed back, and a
         first word that is a form of a translated action's verb replaced by the episode's action
         (``label``, the training-side label the answer names, tells which final words are its
-        object: a label of the episode's own that holds a renamed one, *canvas bag* beside a *bag* in
-        a tote's place, stays whole)."""
+        object). Whole labels are renamed: a kept label that holds a renamed one stays (*canvas bag*
+        beside a *bag* in a tote's place)."""
         if not self or not answer.strip():
             return answer
-        back = {known: own for own, known in self.objects.items()}
-        if label is not None and label not in back:
-            back[label] = label
+        back = {label: label for label in self.kept} | {known: own for own, known in self.objects.items()}
         answer = rename_text(answer, back)
         lemmas = set(verb_lemmas(answer.split()[0]))
         action = next((own for own, known in self.actions.items() if known.split()[0] in lemmas), None)
@@ -229,6 +228,7 @@ class Translator:
             own_actions,
             self._pair(outside_objects, self.objects, taken={*labels, *own_objects.values()}),
             self._pair(outside_verbs, self.actions, taken={*actions, *own_actions.values()}),
+            frozenset(label for label in labels if label not in own_objects),
         )
 
     def __call__(self, samples: Sequence[QuestionSample]) -> tuple[list[QuestionSample], list[Translation]]:

@@ -480,7 +480,7 @@ class VideoQuestions:
 
     def __init__(self, video: Video, split: str):
         self.video = video
-        self.c = video.classes
+        self.classes = video.classes
         self.split = split
         n = len(video.frame_ids)
         self.all = range(n)
@@ -531,7 +531,7 @@ class VideoQuestions:
         """Whether a question asks about a held-out composition: a relation in its arguments (or
         its answer) with an object in its arguments."""
         relations = {a for a in args if isinstance(a, str) and a in REL_FORMS} | {_RELATION_OF.get(answer)}
-        objects = {a for a in args if isinstance(a, str) and a in self.c.object_id}
+        objects = {a for a in args if isinstance(a, str) and a in self.classes.object_id}
         return any((r, o) in NOVEL_COMPOSITIONS for r in relations for o in objects)
 
     # -- grounding pieces
@@ -540,7 +540,9 @@ class VideoQuestions:
         return [self.video.frame_ids[i] for i in frames]
 
     def object_ids(self, obj: str, frames: range) -> list[str]:
-        return [f"{self.c.object_id[obj]}/{self.video.frame_ids[i]}" for i in self.present.get(obj, ()) if i in frames]
+        return [
+            f"{self.classes.object_id[obj]}/{self.video.frame_ids[i]}" for i in self.present.get(obj, ()) if i in frames
+        ]
 
     def relation_ids(self, relation: str, frames: range) -> list[str]:
         names = [relation] if relation != "contact" else [r for r in AG_CONTACT if r not in NOT_CONTACT]
@@ -560,33 +562,35 @@ class VideoQuestions:
 
     def _c_obj_exists(self):
         for relation in REL_FORMS:
-            for obj in self.c.plausible[relation]:
+            for obj in self.classes.plausible[relation]:
                 if self.asked(relation, obj):
                     yield _yes_no(self.holds(relation, obj, self.all)), (relation, obj)
 
     def _r_obj_exists(self, relation, obj):
-        text = f"Did they {REL_FORMS[relation][0]} {article(obj)} {self.c.name[obj]}?"
-        program = f"Exists({self.c.object_id[obj]}, Iterate(video, Filter(frame, {_rid(relation)})))"
-        grounding = self._whole(text, {self.c.name[obj]: self.object_ids(obj, self.all)})
-        return Rendered(text, program, f"yes-no-{self.c.object_id[obj]}", grounding)
+        text = f"Did they {REL_FORMS[relation][0]} {article(obj)} {self.classes.name[obj]}?"
+        program = f"Exists({self.classes.object_id[obj]}, Iterate(video, Filter(frame, {_rid(relation)})))"
+        grounding = self._whole(text, {self.classes.name[obj]: self.object_ids(obj, self.all)})
+        return Rendered(text, program, f"yes-no-{self.classes.object_id[obj]}", grounding)
 
     def _c_obj_exists_time(self):
         for span, when, frames in self.ranges:
             for relation in REL_FORMS:
-                for obj in self.c.plausible[relation]:
+                for obj in self.classes.plausible[relation]:
                     if self.asked(relation, obj):
                         yield _yes_no(self.holds(relation, obj, frames)), (relation, obj, span, when)
 
     def _r_obj_exists_time(self, relation, obj, span, when):
         frames = self._range(span, when)
-        text = f"Did they {REL_FORMS[relation][0]} {article(obj)} {self.c.name[obj]} {when} {self.c.named_action(span.action)}?"
-        program = f"Exists({self.c.object_id[obj]}, Iterate({_iterate(when, span)}, Filter(frame, {_rid(relation)})))"
-        grounding = self._temporal(text, span, when, {self.c.name[obj]: self.object_ids(obj, frames)})
-        return Rendered(text, program, f"yes-no-{self.c.object_id[obj]}", grounding)
+        text = f"Did they {REL_FORMS[relation][0]} {article(obj)} {self.classes.name[obj]} {when} {self.classes.named_action(span.action)}?"
+        program = (
+            f"Exists({self.classes.object_id[obj]}, Iterate({_iterate(when, span)}, Filter(frame, {_rid(relation)})))"
+        )
+        grounding = self._temporal(text, span, when, {self.classes.name[obj]: self.object_ids(obj, frames)})
+        return Rendered(text, program, f"yes-no-{self.classes.object_id[obj]}", grounding)
 
     def _pairs(self):
         for relation in REL_FORMS:
-            objects = [o for o in self.c.plausible[relation] if self.asked(relation, o)]
+            objects = [o for o in self.classes.plausible[relation] if self.asked(relation, o)]
             for i, a in enumerate(objects):
                 for b in objects[i + 1 :]:
                     yield relation, a, b, self.holds(relation, a, self.all), self.holds(relation, b, self.all)
@@ -596,46 +600,44 @@ class VideoQuestions:
             yield _yes_no(has_a and has_b), (relation, a, b)
 
     def _r_obj_and(self, relation, a, b):
-        text = (
-            f"Did they {REL_FORMS[relation][0]} both {article(a)} {self.c.name[a]} and {article(b)} {self.c.name[b]}?"
-        )
+        text = f"Did they {REL_FORMS[relation][0]} both {article(a)} {self.classes.name[a]} and {article(b)} {self.classes.name[b]}?"
         program = (
-            f"And(Exists({self.c.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
-            f"Exists({self.c.object_id[b]}, Iterate(video, Filter(frame, {_rid(relation)}))))"
+            f"And(Exists({self.classes.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
+            f"Exists({self.classes.object_id[b]}, Iterate(video, Filter(frame, {_rid(relation)}))))"
         )
         grounding = self._whole(
             text,
             {
-                f" {self.c.name[a]} and": self.object_ids(a, self.all),
-                f" {self.c.name[b]}?": self.object_ids(b, self.all),
+                f" {self.classes.name[a]} and": self.object_ids(a, self.all),
+                f" {self.classes.name[b]}?": self.object_ids(b, self.all),
             },
         )
-        return Rendered(text, program, f"and-{self.c.object_id[a]}-{self.c.object_id[b]}", grounding)
+        return Rendered(text, program, f"and-{self.classes.object_id[a]}-{self.classes.object_id[b]}", grounding)
 
     def _c_obj_xor(self):
         for relation, a, b, has_a, has_b in self._pairs():
             yield _yes_no(has_a != has_b), (relation, a, b)
 
     def _r_obj_xor(self, relation, a, b):
-        text = f"Did they {REL_FORMS[relation][0]} {article(a)} {self.c.name[a]} or {article(b)} {self.c.name[b]} but not both?"
+        text = f"Did they {REL_FORMS[relation][0]} {article(a)} {self.classes.name[a]} or {article(b)} {self.classes.name[b]} but not both?"
         program = (
-            f"Xor(Exists({self.c.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
-            f"Exists({self.c.object_id[b]}, Iterate(video, Filter(frame, {_rid(relation)}))))"
+            f"Xor(Exists({self.classes.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
+            f"Exists({self.classes.object_id[b]}, Iterate(video, Filter(frame, {_rid(relation)}))))"
         )
         grounding = self._whole(
             text,
             {
-                f" {self.c.name[a]} or": self.object_ids(a, self.all),
-                f" {self.c.name[b]} but": self.object_ids(b, self.all),
+                f" {self.classes.name[a]} or": self.object_ids(a, self.all),
+                f" {self.classes.name[b]} but": self.object_ids(b, self.all),
             },
         )
-        return Rendered(text, program, f"xor-{self.c.object_id[a]}-{self.c.object_id[b]}", grounding)
+        return Rendered(text, program, f"xor-{self.classes.object_id[a]}-{self.classes.object_id[b]}", grounding)
 
     def _c_obj_what(self):
         for relation in REL_FORMS:
             objects = self.objects_with(relation, self.all)
             if len(objects) == 1 and self.asked(relation, objects[0]):
-                yield self.c.name[objects[0]], (relation,)
+                yield self.classes.name[objects[0]], (relation,)
 
     def _r_obj_what(self, relation):
         text = f"What were they {REL_FORMS[relation][1]}?"
@@ -648,12 +650,12 @@ class VideoQuestions:
             for relation in REL_FORMS:
                 objects = self.objects_with(relation, frames)
                 if len(objects) == 1 and self.asked(relation, objects[0]):
-                    yield self.c.name[objects[0]], (relation, span, when)
+                    yield self.classes.name[objects[0]], (relation, span, when)
 
     def _r_obj_what_time(self, relation, span, when):
         frames = self._range(span, when)
         part = REL_FORMS[relation][1]
-        text = f"What were they {part} {when} {self.c.named_action(span.action)}?"
+        text = f"What were they {part} {when} {self.classes.named_action(span.action)}?"
         program = f"Query(objects, Iterate({_iterate(when, span)}, Filter(frame, {_rid(relation)})))"
         grounding = self._temporal(text, span, when, {part: self.relation_ids(relation, frames)})
         return Rendered(text, program, _rid(relation), grounding)
@@ -661,21 +663,23 @@ class VideoQuestions:
     def _c_obj_choose(self):
         for relation in REL_FORMS:
             has = [
-                o for o in self.c.plausible[relation] if self.holds(relation, o, self.all) and self.asked(relation, o)
+                o
+                for o in self.classes.plausible[relation]
+                if self.holds(relation, o, self.all) and self.asked(relation, o)
             ]
-            hasnt = [o for o in self.c.plausible[relation] if o not in has and self.asked(relation, o)]
+            hasnt = [o for o in self.classes.plausible[relation] if o not in has and self.asked(relation, o)]
             for a in has:
                 for b in hasnt:
-                    yield from _both_orders(self.c.name[a], relation, a, b)
+                    yield from _both_orders(self.classes.name[a], relation, a, b)
 
     def _r_obj_choose(self, relation, a, b):
-        text = f"Were they {REL_FORMS[relation][1]} the {self.c.name[a]} or the {self.c.name[b]}?"
+        text = f"Were they {REL_FORMS[relation][1]} the {self.classes.name[a]} or the {self.classes.name[b]}?"
         program = (
-            f"Choose(Exists({self.c.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
-            f"{self.c.object_id[a]}, {self.c.object_id[b]})"
+            f"Choose(Exists({self.classes.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
+            f"{self.classes.object_id[a]}, {self.classes.object_id[b]})"
         )
         grounding = self._choice(text, a, b)
-        return Rendered(text, program, f"{self.c.object_id[a]}-{self.c.object_id[b]}", grounding)
+        return Rendered(text, program, f"{self.classes.object_id[a]}-{self.classes.object_id[b]}", grounding)
 
     def _c_obj_first_choose(self):
         for relation in REL_FORMS:
@@ -683,13 +687,15 @@ class VideoQuestions:
             for a in objects:
                 for b in objects:
                     if a != b and self.first(relation, a) < self.first(relation, b):
-                        yield from _both_orders(self.c.name[a], relation, a, b)
+                        yield from _both_orders(self.classes.name[a], relation, a, b)
 
     def _r_obj_first_choose(self, relation, a, b):
-        text = f"Which were they {REL_FORMS[relation][1]} first, the {self.c.name[a]} or the {self.c.name[b]}?"
-        program = f"Choose(First(Iterate(video, Filter(frame, {_rid(relation)}))), {self.c.object_id[a]}, {self.c.object_id[b]})"
+        text = (
+            f"Which were they {REL_FORMS[relation][1]} first, the {self.classes.name[a]} or the {self.classes.name[b]}?"
+        )
+        program = f"Choose(First(Iterate(video, Filter(frame, {_rid(relation)}))), {self.classes.object_id[a]}, {self.classes.object_id[b]})"
         grounding = self._choice(text, a, b)
-        return Rendered(text, program, f"{self.c.object_id[a]}-{self.c.object_id[b]}", grounding)
+        return Rendered(text, program, f"{self.classes.object_id[a]}-{self.classes.object_id[b]}", grounding)
 
     def _c_obj_first_verify(self):
         for relation in REL_FORMS:
@@ -703,10 +709,10 @@ class VideoQuestions:
                     yield _yes_no(start == starts[0]), (relation, obj)
 
     def _r_obj_first_verify(self, relation, obj):
-        text = f"Was the {self.c.name[obj]} the first thing they were {REL_FORMS[relation][1]}?"
-        program = f"Equals(First(Iterate(video, Filter(frame, {_rid(relation)}))), {self.c.object_id[obj]})"
-        grounding = self._whole(text, {self.c.name[obj]: self.object_ids(obj, self.all)})
-        return Rendered(text, program, f"yes-no-{self.c.object_id[obj]}", grounding)
+        text = f"Was the {self.classes.name[obj]} the first thing they were {REL_FORMS[relation][1]}?"
+        program = f"Equals(First(Iterate(video, Filter(frame, {_rid(relation)}))), {self.classes.object_id[obj]})"
+        grounding = self._whole(text, {self.classes.name[obj]: self.object_ids(obj, self.all)})
+        return Rendered(text, program, f"yes-no-{self.classes.object_id[obj]}", grounding)
 
     def _c_obj_first_last(self):
         for relation in REL_FORMS:
@@ -716,7 +722,7 @@ class VideoQuestions:
                 ranked = sorted(objects, key=moment)
                 unique = len(ranked) == 1 or (len(ranked) > 1 and moment(ranked[0]) < moment(ranked[1]))
                 if unique and self.asked(relation, ranked[0]):
-                    yield self.c.name[ranked[0]], (relation, which)
+                    yield self.classes.name[ranked[0]], (relation, which)
 
     def _r_obj_first_last(self, relation, which):
         text = f"What was the {which} thing they were {REL_FORMS[relation][1]}?"
@@ -725,69 +731,78 @@ class VideoQuestions:
         return Rendered(text, program, f"{which}-{_rid(relation)}", grounding)
 
     def _c_obj_act_what(self):
-        for verb in self.c.world.verbs:
+        for verb in self.classes.world.verbs:
             objects = self.verbed(verb, self.all)
             if len(objects) == 1:
-                yield self.c.name[objects[0]], (verb,)
+                yield self.classes.name[objects[0]], (verb,)
 
     def _r_obj_act_what(self, verb):
-        text = f"What did they {self.c.world.verb_forms[verb][0]}?"
-        program = f"Query(objects, Iterate(video, Filter(frame, {self.c.verb_id[verb]})))"
-        grounding = self._whole(text, {self.c.world.verb_forms[verb][0]: self._verb_ids(verb, self.all)})
-        return Rendered(text, program, self.c.verb_id[verb], grounding)
+        text = f"What did they {self.classes.world.verb_forms[verb][0]}?"
+        program = f"Query(objects, Iterate(video, Filter(frame, {self.classes.verb_id[verb]})))"
+        grounding = self._whole(text, {self.classes.world.verb_forms[verb][0]: self._verb_ids(verb, self.all)})
+        return Rendered(text, program, self.classes.verb_id[verb], grounding)
 
     def _c_obj_act_choose(self):
-        for verb in self.c.world.verbs:
+        for verb in self.classes.world.verbs:
             done = self.verbed(verb, self.all)
-            others = [o for o in self.c.world.verb_objects[verb] if o not in done]
+            others = [o for o in self.classes.world.verb_objects[verb] if o not in done]
             for a in done:
                 for b in others:
-                    yield from _both_orders(self.c.name[a], verb, a, b)
+                    yield from _both_orders(self.classes.name[a], verb, a, b)
 
     def _r_obj_act_choose(self, verb, a, b):
-        text = f"Did they {self.c.world.verb_forms[verb][0]} the {self.c.name[a]} or the {self.c.name[b]}?"
+        text = f"Did they {self.classes.world.verb_forms[verb][0]} the {self.classes.name[a]} or the {self.classes.name[b]}?"
         program = (
-            f"Choose(Exists({self.c.object_id[a]}, Iterate(video, Filter(frame, {self.c.verb_id[verb]}))), "
-            f"{self.c.object_id[a]}, {self.c.object_id[b]})"
+            f"Choose(Exists({self.classes.object_id[a]}, Iterate(video, Filter(frame, {self.classes.verb_id[verb]}))), "
+            f"{self.classes.object_id[a]}, {self.classes.object_id[b]})"
         )
         grounding = self._choice(text, a, b)
-        return Rendered(text, program, f"{self.c.verb_id[verb]}-{self.c.object_id[a]}-{self.c.object_id[b]}", grounding)
+        return Rendered(
+            text,
+            program,
+            f"{self.classes.verb_id[verb]}-{self.classes.object_id[a]}-{self.classes.object_id[b]}",
+            grounding,
+        )
 
     def _c_obj_act_time(self):
         for span, when, frames in self.ranges:
-            for verb in self.c.world.verbs:
+            for verb in self.classes.world.verbs:
                 objects = self.verbed(verb, frames)
                 if len(objects) == 1:
-                    yield self.c.name[objects[0]], (verb, span, when)
+                    yield self.classes.name[objects[0]], (verb, span, when)
 
     def _r_obj_act_time(self, verb, span, when):
         frames = self._range(span, when)
-        text = f"What did they {self.c.world.verb_forms[verb][0]} {when} {self.c.named_action(span.action)}?"
-        program = f"Query(objects, Iterate({_iterate(when, span)}, Filter(frame, {self.c.verb_id[verb]})))"
-        grounding = self._temporal(text, span, when, {self.c.world.verb_forms[verb][0]: self._verb_ids(verb, frames)})
-        return Rendered(text, program, self.c.verb_id[verb], grounding)
+        text = (
+            f"What did they {self.classes.world.verb_forms[verb][0]} {when} {self.classes.named_action(span.action)}?"
+        )
+        program = f"Query(objects, Iterate({_iterate(when, span)}, Filter(frame, {self.classes.verb_id[verb]})))"
+        grounding = self._temporal(
+            text, span, when, {self.classes.world.verb_forms[verb][0]: self._verb_ids(verb, frames)}
+        )
+        return Rendered(text, program, self.classes.verb_id[verb], grounding)
 
     def _c_act_what_time(self):
         actions = self.video.actions
         for span in self.unique:
             i = actions.index(span)
             if i + 1 < len(actions):
-                yield self.c.action_phrase(actions[i + 1].action), (span, "after")
+                yield self.classes.action_phrase(actions[i + 1].action), (span, "after")
             if i > 0:
-                yield self.c.action_phrase(actions[i - 1].action), (span, "before")
+                yield self.classes.action_phrase(actions[i - 1].action), (span, "before")
 
     def _r_act_what_time(self, span, when):
-        text = f"What did they do {'right ' if when == 'after' else 'just '}{when} {self.c.named_action(span.action)}?"
+        text = f"What did they do {'right ' if when == 'after' else 'just '}{when} {self.classes.named_action(span.action)}?"
         program = f"Query(actions, {'First' if when == 'after' else 'Last'}(Iterate({_iterate(when, span)}, actions)))"
         # the neighbouring action is found among the frames on that side of the named one
         grounding = self._temporal(text, span, when, {})
-        return Rendered(text, program, self.c.action_id[span.action], grounding)
+        return Rendered(text, program, self.classes.action_id[span.action], grounding)
 
     def _c_act_first_last(self):
         actions = self.video.actions
         if len(actions) >= 2:
-            yield self.c.action_phrase(actions[0].action), ("first",)
-            yield self.c.action_phrase(actions[-1].action), ("last",)
+            yield self.classes.action_phrase(actions[0].action), ("first",)
+            yield self.classes.action_phrase(actions[-1].action), ("last",)
 
     def _r_act_first_last(self, which):
         text = f"What did they do {which}?"
@@ -801,11 +816,13 @@ class VideoQuestions:
                     yield ("Before" if a.last < b.first else "After"), (a, b)
 
     def _r_act_order_choose(self, a, b):
-        done = f"{self.c.world.verb_forms[a.action.verb][0]} the {self.c.name[a.action.obj]}"
-        text = f"Did they {done} before or after {self.c.named_action(b.action)}?"
+        done = f"{self.classes.world.verb_forms[a.action.verb][0]} the {self.classes.name[a.action.obj]}"
+        text = f"Did they {done} before or after {self.classes.named_action(b.action)}?"
         program = f"Compare(Before({a.vertex_id}, {b.vertex_id}), before, after)"
-        grounding = self._whole(text, {done: [a.vertex_id], self.c.named_action(b.action): [b.vertex_id]})
-        return Rendered(text, program, f"{self.c.action_id[a.action]}-{self.c.action_id[b.action]}", grounding)
+        grounding = self._whole(text, {done: [a.vertex_id], self.classes.named_action(b.action): [b.vertex_id]})
+        return Rendered(
+            text, program, f"{self.classes.action_id[a.action]}-{self.classes.action_id[b.action]}", grounding
+        )
 
     def _c_act_first_verify(self):
         actions = self.video.actions
@@ -815,40 +832,43 @@ class VideoQuestions:
                 yield _yes_no(span is actions[-1]), (span, "last")
 
     def _r_act_first_verify(self, span, which):
-        text = f"Were they {self.c.named_action(span.action)} {which}?"
+        text = f"Were they {self.classes.named_action(span.action)} {which}?"
         program = f"Equals({which.title()}(Iterate(video, actions)), {span.vertex_id})"
-        return Rendered(text, program, f"{which}-{self.c.action_id[span.action]}", self._whole(text, {}))
+        return Rendered(text, program, f"{which}-{self.classes.action_id[span.action]}", self._whole(text, {}))
 
     def _c_act_or_choose(self):
         for span in self.unique:
             obj = span.action.obj
-            for verb in self.c.world.object_verbs[obj]:
-                if self.c.world.action(verb, obj) not in self.performed:
-                    answer = f"{self.c.world.verb_forms[span.action.verb][1]} the {self.c.name[obj]}"
+            for verb in self.classes.world.object_verbs[obj]:
+                if self.classes.world.action(verb, obj) not in self.performed:
+                    answer = f"{self.classes.world.verb_forms[span.action.verb][1]} the {self.classes.name[obj]}"
                     yield answer, (obj, span.action.verb, verb, span)
                     yield answer, (obj, verb, span.action.verb, span)
 
     def _r_act_or_choose(self, obj, first, second, span):
-        text = (
-            f"Did they {self.c.world.verb_forms[first][0]} the {self.c.name[obj]} or {self.c.world.it_phrase(second)}?"
+        text = f"Did they {self.classes.world.verb_forms[first][0]} the {self.classes.name[obj]} or {self.classes.world.it_phrase(second)}?"
+        program = (
+            f"Choose(Exists({span.vertex_id}, video), {self.classes.verb_id[first]}, {self.classes.verb_id[second]})"
         )
-        program = f"Choose(Exists({span.vertex_id}, video), {self.c.verb_id[first]}, {self.c.verb_id[second]})"
-        grounding = self._whole(text, {f"the {self.c.name[obj]}": self.object_ids(obj, self.all)})
+        grounding = self._whole(text, {f"the {self.classes.name[obj]}": self.object_ids(obj, self.all)})
         return Rendered(
-            text, program, f"{self.c.object_id[obj]}-{self.c.verb_id[first]}-{self.c.verb_id[second]}", grounding
+            text,
+            program,
+            f"{self.classes.object_id[obj]}-{self.classes.verb_id[first]}-{self.classes.verb_id[second]}",
+            grounding,
         )
 
     def _c_act_exists(self):
         for obj in sorted(self.present):
-            for verb in self.c.world.object_verbs.get(obj, ()):
-                if verb not in self.c.relation_verbs:
-                    yield _yes_no(self.c.world.action(verb, obj) in self.performed), (verb, obj)
+            for verb in self.classes.world.object_verbs.get(obj, ()):
+                if verb not in self.classes.relation_verbs:
+                    yield _yes_no(self.classes.world.action(verb, obj) in self.performed), (verb, obj)
 
     def _r_act_exists(self, verb, obj):
-        action = self.c.action_id[self.c.world.action(verb, obj)]
-        text = f"Did they {self.c.world.verb_forms[verb][0]} the {self.c.name[obj]}?"
+        action = self.classes.action_id[self.classes.world.action(verb, obj)]
+        text = f"Did they {self.classes.world.verb_forms[verb][0]} the {self.classes.name[obj]}?"
         program = f"Exists({action}, Iterate(video, actions))"
-        grounding = self._whole(text, {f"the {self.c.name[obj]}": self.object_ids(obj, self.all)})
+        grounding = self._whole(text, {f"the {self.classes.name[obj]}": self.object_ids(obj, self.all)})
         return Rendered(text, program, f"yes-no-{action}", grounding)
 
     def _durations(self):
@@ -861,16 +881,19 @@ class VideoQuestions:
 
     def _c_act_longer_choose(self):
         for longer, shorter in self._durations():
-            yield self.c.action_phrase(longer.action), (longer, shorter)
-            yield self.c.action_phrase(longer.action), (shorter, longer)
+            yield self.classes.action_phrase(longer.action), (longer, shorter)
+            yield self.classes.action_phrase(longer.action), (shorter, longer)
 
     def _r_act_longer_choose(self, a, b):
-        text = f"Were they {self.c.named_action(a.action)} or {self.c.named_action(b.action)} for longer?"
+        text = f"Were they {self.classes.named_action(a.action)} or {self.classes.named_action(b.action)} for longer?"
         program = f"Choose(Longer(Length({a.vertex_id}), Length({b.vertex_id})), {a.vertex_id}, {b.vertex_id})"
         grounding = self._whole(
-            text, {self.c.named_action(a.action): [a.vertex_id], self.c.named_action(b.action): [b.vertex_id]}
+            text,
+            {self.classes.named_action(a.action): [a.vertex_id], self.classes.named_action(b.action): [b.vertex_id]},
         )
-        return Rendered(text, program, f"{self.c.action_id[a.action]}-{self.c.action_id[b.action]}", grounding)
+        return Rendered(
+            text, program, f"{self.classes.action_id[a.action]}-{self.classes.action_id[b.action]}", grounding
+        )
 
     def _c_act_longer_verify(self):
         for longer, shorter in self._durations():
@@ -878,12 +901,15 @@ class VideoQuestions:
             yield "No", (shorter, longer)
 
     def _r_act_longer_verify(self, a, b):
-        text = f"Were they {self.c.named_action(a.action)} for longer than they were {self.c.named_action(b.action)}?"
+        text = f"Were they {self.classes.named_action(a.action)} for longer than they were {self.classes.named_action(b.action)}?"
         program = f"Longer(Length({a.vertex_id}), Length({b.vertex_id}))"
         grounding = self._whole(
-            text, {self.c.named_action(a.action): [a.vertex_id], self.c.named_action(b.action): [b.vertex_id]}
+            text,
+            {self.classes.named_action(a.action): [a.vertex_id], self.classes.named_action(b.action): [b.vertex_id]},
         )
-        return Rendered(text, program, f"{self.c.action_id[a.action]}-{self.c.action_id[b.action]}", grounding)
+        return Rendered(
+            text, program, f"{self.classes.action_id[a.action]}-{self.classes.action_id[b.action]}", grounding
+        )
 
     def _c_rel_what_time(self):
         contacts = [r for r in REL_FORMS if r in AG_CONTACT]
@@ -895,29 +921,29 @@ class VideoQuestions:
 
     def _r_rel_what_time(self, obj, span, when):
         frames = self._range(span, when)
-        text = f"What were they doing to the {self.c.name[obj]} {when} {self.c.named_action(span.action)}?"
-        program = f"Query(relations, Iterate({_iterate(when, span)}, Filter(frame, {self.c.object_id[obj]})))"
-        grounding = self._temporal(text, span, when, {f"the {self.c.name[obj]}": self.object_ids(obj, frames)})
-        return Rendered(text, program, self.c.object_id[obj], grounding)
+        text = f"What were they doing to the {self.classes.name[obj]} {when} {self.classes.named_action(span.action)}?"
+        program = f"Query(relations, Iterate({_iterate(when, span)}, Filter(frame, {self.classes.object_id[obj]})))"
+        grounding = self._temporal(text, span, when, {f"the {self.classes.name[obj]}": self.object_ids(obj, frames)})
+        return Rendered(text, program, self.classes.object_id[obj], grounding)
 
     def _c_rel_while_verify(self):
         for span in self.unique:
             frames = self.action_frames(span)
             for obj in sorted({o for i in frames for o in self.video.relations[i]}):
                 for relation in REL_FORMS:
-                    if obj in self.c.plausible[relation] and self.asked(relation, obj):
+                    if obj in self.classes.plausible[relation] and self.asked(relation, obj):
                         yield _yes_no(self.holds(relation, obj, frames)), (relation, obj, span)
 
     def _r_rel_while_verify(self, relation, obj, span):
         frames = self.action_frames(span)
-        text = f"Were they {REL_FORMS[relation][1]} the {self.c.name[obj]} while {self.c.named_action(span.action)}?"
-        program = f"Exists({self.c.object_id[obj]}, Iterate({span.vertex_id}, Filter(frame, {_rid(relation)})))"
+        text = f"Were they {REL_FORMS[relation][1]} the {self.classes.name[obj]} while {self.classes.named_action(span.action)}?"
+        program = f"Exists({self.classes.object_id[obj]}, Iterate({span.vertex_id}, Filter(frame, {_rid(relation)})))"
         grounding = {
             **_span(text, REL_FORMS[relation][1], self.relation_ids(relation, frames)),
-            **_span(text, f"the {self.c.name[obj]}", self.object_ids(obj, frames)),
-            **_span(text, self.c.named_action(span.action), [span.vertex_id]),
+            **_span(text, f"the {self.classes.name[obj]}", self.object_ids(obj, frames)),
+            **_span(text, self.classes.named_action(span.action), [span.vertex_id]),
         }
-        return Rendered(text, program, f"{_rid(relation)}-{self.c.object_id[obj]}", grounding)
+        return Rendered(text, program, f"{_rid(relation)}-{self.classes.object_id[obj]}", grounding)
 
     # -- helpers for temporal questions
 
@@ -926,7 +952,7 @@ class VideoQuestions:
 
     def _verb_ids(self, verb: str, frames: range) -> list[str]:
         hits = sorted({i for (v, _), idx in self.verb.items() if v == verb for i in idx if i in frames})
-        return [f"{self.c.verb_id[verb]}/{self.video.frame_ids[i]}" for i in hits]
+        return [f"{self.classes.verb_id[verb]}/{self.video.frame_ids[i]}" for i in hits]
 
     def _whole(self, text: str, named: dict[str, list[str]]) -> dict[str, list[str]]:
         """Grounding of a question about the whole video ("X-X") and what it names."""
@@ -940,8 +966,8 @@ class VideoQuestions:
         return self._whole(
             text,
             {
-                f"the {self.c.name[a]} or": self.object_ids(a, self.all),
-                f"the {self.c.name[b]}?": self.object_ids(b, self.all),
+                f"the {self.classes.name[a]} or": self.object_ids(a, self.all),
+                f"the {self.classes.name[b]}?": self.object_ids(b, self.all),
             },
         )
 
@@ -950,7 +976,7 @@ class VideoQuestions:
         the frames on that side of it, and what the question names within them."""
         grounding = {
             **_span(text, when, self.frame_ids(self._range(span, when))),
-            **_span(text, self.c.named_action(span.action), [span.vertex_id]),
+            **_span(text, self.classes.named_action(span.action), [span.vertex_id]),
         }
         for fragment, ids in named.items():
             grounding.update(_span(text, fragment, ids))

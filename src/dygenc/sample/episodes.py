@@ -161,7 +161,7 @@ def episodes(
     taken: set[str],
     short_share: float,
     perceived_share: float,
-    worlds: Sequence[Classes] = (HOUSEHOLD_CLASSES,),
+    worlds: Sequence[Classes],
 ):
     """The split's episode records, one per video of ``per_video`` questions (the last ones fewer),
     a ``short_share`` of them short (:func:`dygenc.sample.agqa.make_video`), a ``perceived_share``
@@ -206,13 +206,13 @@ def write_episode_sample(
         raise ValueError(f"the episode sample has the splits {known}, not {', '.join(sorted(unknown))}")
     classes = {split: tuple(Classes.of(world) for world in split_worlds) for split, split_worlds in worlds.items()}
     taken = set() if taken is None else taken
+    shares = short_share, perceived_share
     written = {}
     with atomic_dir(out) as tmp:
         for split, n in split_sizes.items():
             with open(tmp / f"{split}.jsonl", "w", encoding="utf-8") as handle:
                 written[split] = 0
                 split_worlds = classes.get(split, (HOUSEHOLD_CLASSES,))
-                shares = short_share, perceived_share
                 for episode in episodes(split, n, per_video, seed, taken, *shares, split_worlds):
                     handle.write(json.dumps(episode) + "\n")
                     written[split] += len(episode["qa"])
