@@ -35,6 +35,7 @@ stages:
       - src/dygenc/data/clauses.py
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
       - src/dygenc/errors.py
       - src/dygenc/io.py
@@ -60,6 +61,7 @@ stages:
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
       - src/dygenc/errors.py
       - src/dygenc/fitting.py
@@ -115,6 +117,7 @@ stages:
       - src/dygenc/data/embeddings.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
       - src/dygenc/errors.py
       - src/dygenc/fitting.py
@@ -156,6 +159,7 @@ stages:
       - src/dygenc/data/episodes.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
       - src/dygenc/errors.py
       - src/dygenc/evaluation/metrics.py
@@ -226,6 +230,7 @@ stages:
       - src/dygenc/data/episodes.py
       - src/dygenc/data/graphs.py
       - src/dygenc/data/prompts.py
+      - src/dygenc/data/renaming.py
       - src/dygenc/data/shards.py
       - src/dygenc/errors.py
       - src/dygenc/grounding.py

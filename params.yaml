@@ -51,6 +51,7 @@ embed:
   dtype: float64                # float64 | float32 (faster on a GPU; a vector then depends on its batch in the last bits)
   batch_size: 256
   cache_dir: null               # (encoder, text) cache; null: $DYGENC_CACHE_DIR or ~/.cache/dygenc
+  rename_words: 0               # words of the encoder's vocabulary the training split never uses, for align / train.rename_objects and rename_actions (0: none)
 
 model:
   variant: dygenc               # dygenc | full_text | zero_shot | question_only
@@ -96,6 +97,8 @@ align:                          # stage 1: the graph path alone, against the ans
   episode_batches: true         # batches of whole episodes: each graph encoded once for all its questions (false: questions one by one)
   flip_pe_signs: true           # random Laplacian-PE signs per graph while training (false: the signs prepare stored)
   closed_answers: 8             # the training split's N most frequent binary answers join every batch's candidates, so a yes / no or before / after question always meets its alternative (0: the batch's answers alone)
+  rename_objects: 0.0           # the share of training episodes whose objects are renamed on the fly to random words of embed.rename_words (0: none, the paper)
+  rename_actions: 0.0           # the share whose actions are renamed to random verbs among those words, in every inflection (0: none, the paper)
 
 train:                          # stage 2: the whole model
   epochs: 3                     # each limit_train_batches of the training split, validated after it
@@ -113,6 +116,8 @@ train:                          # stage 2: the whole model
   shuffle_buffer: 2000
   episode_batches: true
   flip_pe_signs: true
+  rename_objects: 0.0
+  rename_actions: 0.0
   val_accuracy_questions: 64    # greedy accuracy on the first N validation questions at each validation
   val_max_new_tokens: 12
   limit_train_batches: 0.3      # the share of the training split an epoch takes

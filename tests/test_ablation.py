@@ -82,6 +82,7 @@ TE_METRICS = {
 
 OPEN_VOCABULARY_METRICS = {
     "eval/accuracy": 0.71,
+    "eval/test_novel_rooms/accuracy": 0.58,
     "eval/test_novel_objects/accuracy": 0.64,
     "eval/test_novel_verbs/accuracy": 0.5,
     "eval/llm_input_tokens": 31.25,
@@ -147,11 +148,11 @@ def test_grid_table_prints_and_writes_the_paper_shaped_markdown(store, tmp_path,
 def test_open_vocabulary_table_shows_each_split_and_the_llm_tokens(store, capsys):
     assert main(["--params", str(store["params"]), "grid", "table", "open_vocabulary"]) == 0
     assert capsys.readouterr().out.splitlines() == [
-        "**Grid open_vocabulary (6 variants)**",
+        "**Grid open_vocabulary (9 variants)**",
         "",
-        "| Setup | In-vocab test | Novel objects | Novel verbs | LLM tokens | Compr. |",
-        "|---|---|---|---|---|---|",
-        "| translation | 0.71 | 0.64 | 0.50 | 31.2 | 0.031x |",
+        "| Setup | In-vocab test | Novel rooms | Novel objects | Novel verbs | LLM tokens | Compr. |",
+        "|---|---|---|---|---|---|---|",
+        "| translation | 0.71 | 0.58 | 0.64 | 0.50 | 31.2 | 0.031x |",
     ]
 
 
@@ -214,6 +215,9 @@ def test_grids_hold_the_papers_variants():
             "pointer + the action's verb",
             "translation",
             "translation + pointer + action",
+            "renaming + pointer + action",
+            "renaming + translation + pointer + action",
+            "renaming objects and actions + translation + pointer + action",
         ],
         "wording": ["default", "question-agnostic queries", "lighter LoRA"],
     }

@@ -32,6 +32,9 @@ _NO_GRAPH = {
 # mean pooling, an MLP projector, one learning rate of 2e-5, a warm-up epoch, 5 epochs).
 _PAPER = overlay_settings(PROFILES / "paper.yaml")
 _UNTRANSLATED = {"translation.objects": False, "translation.actions": False}
+# a quarter of the training episodes renamed, in both stages, to words no training text has
+_RENAMING = {"embed.rename_words": 5000, "align.rename_objects": 0.25, "train.rename_objects": 0.25}
+_ACTION_RENAMING = {"align.rename_actions": 0.25, "train.rename_actions": 0.25}
 
 GRIDS: dict[str, dict[str, dict]] = {
     # paper Table I: temporal encoding at k = 1
@@ -99,6 +102,24 @@ GRIDS: dict[str, dict[str, dict]] = {
             "translation.objects": True,
             "translation.actions": True,
         },
+        # label-renaming augmentation: reading a label off the graph the only way to name it
+        "renaming + pointer + action": {
+            "grounding.enabled": True,
+            "grounding.actions": True,
+            **_RENAMING,
+            **_UNTRANSLATED,
+        },
+        "renaming + translation + pointer + action": {
+            "grounding.enabled": True,
+            "grounding.actions": True,
+            **_RENAMING,
+        },
+        "renaming objects and actions + translation + pointer + action": {
+            "grounding.enabled": True,
+            "grounding.actions": True,
+            **_RENAMING,
+            **_ACTION_RENAMING,
+        },
     },
     # a question in words no training question has (test_novel_phrasing against the same questions in
     # test_agqa): the question's embedding in the Q-Former's queries (and the frame offsets it weighs),
@@ -109,7 +130,7 @@ GRIDS: dict[str, dict[str, dict]] = {
         "lighter LoRA": {"model.lora.r": 2, "model.lora.alpha": 4},
     },
 }
-NOVEL_SPLITS = ("test_novel_objects", "test_novel_verbs")
+NOVEL_SPLITS = ("test_novel_rooms", "test_novel_objects", "test_novel_verbs")
 
 
 def grid(name: str) -> dict[str, dict]:
@@ -240,7 +261,7 @@ def open_vocabulary_table(rows: list[dict], title: str) -> str:
         ]
         for r in rows
     ]
-    header = ["Setup", "In-vocab test", "Novel objects", "Novel verbs", "LLM tokens", "Compr."]
+    header = ["Setup", "In-vocab test", "Novel rooms", "Novel objects", "Novel verbs", "LLM tokens", "Compr."]
     return _markdown(title, header, body)
 
 

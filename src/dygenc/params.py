@@ -75,6 +75,7 @@ class EmbedParams:
     dtype: str
     batch_size: int
     cache_dir: str | None
+    rename_words: int
 
 
 @dataclass
@@ -90,6 +91,8 @@ class AlignParams:
     episode_batches: bool
     flip_pe_signs: bool
     closed_answers: int
+    rename_objects: float
+    rename_actions: float
 
 
 @dataclass
@@ -109,6 +112,8 @@ class TrainParams:
     shuffle_buffer: int
     episode_batches: bool
     flip_pe_signs: bool
+    rename_objects: float
+    rename_actions: float
     val_accuracy_questions: int
     val_max_new_tokens: int
     limit_train_batches: float
@@ -274,6 +279,12 @@ class Params:
             raise ParamsError(f"runtime.deterministic must be true, false or warn, got {self.runtime.deterministic!r}")
         if not 0.0 <= self.grounding.copy_weight < 1.0:
             raise ParamsError(f"grounding.copy_weight must be within [0, 1), got {self.grounding.copy_weight}")
+        for section in ("align", "train"):
+            for key in ("rename_objects", "rename_actions"):
+                if not 0.0 <= getattr(getattr(self, section), key) <= 1.0:
+                    raise ParamsError(
+                        f"{section}.{key} is a share of episodes within [0, 1], got {getattr(getattr(self, section), key)}"
+                    )
         for key in ("episode_short_share", "episode_perceived_share"):
             if not 0.0 <= getattr(self.sample, key) <= 1.0:
                 raise ParamsError(f"sample.{key} must be within [0, 1], got {getattr(self.sample, key)}")

@@ -16,9 +16,10 @@ import torch
 from torch import Tensor
 
 from dygenc.data.clauses import clause_texts, split_anchor
-from dygenc.data.embeddings import LabelTable
+from dygenc.data.embeddings import Embedder, LabelTable, table_of
 from dygenc.data.graphs import episode_labels, textualize
 from dygenc.data.prompts import AnswerDrafts, Continuations, PromptInput, PromptLayouts, TokenBatch
+from dygenc.data.renaming import LabelRenamer
 from dygenc.data.shards import QuestionSample
 from dygenc.errors import DataError
 from dygenc.model.config import ModelConfig
@@ -189,8 +190,11 @@ class Collator:
 
     ``model`` decides the graph part (graphs to encode, graphs as text, or none) and the number of
     soft tokens; ``layouts`` (absent for stage 1, which trains the graph path alone) builds the token
-    layouts; ``flip_pe_signs`` (training) applies :func:`flip_pe_signs`. Sequences longer than
-    ``max_graphs`` are refused here, naming the question, rather than running out of memory later.
+    layouts; ``flip_pe_signs`` (training) applies :func:`flip_pe_signs`; ``rename`` (training)
+    renames the labels of some episodes first (:mod:`dygenc.data.renaming`), the renamed strings the
+    table lacks embedded through the cached :class:`~dygenc.data.embeddings.Embedder`. Sequences
+    longer than ``max_graphs`` are refused here, naming the question, rather than running out of
+    memory later.
     """
 
     def __init__(
@@ -201,6 +205,7 @@ class Collator:
         layouts: PromptLayouts | None = None,
         flip_pe_signs: bool = False,
         closed_answers: Sequence[str] = (),
+        rename: LabelRenamer | None = None,
     ) -> None:
         self.table = table
         self.model = model
@@ -208,6 +213,8 @@ class Collator:
         self.layouts = layouts
         self.flip_pe_signs = flip_pe_signs
         self.closed_answers = list(closed_answers)
+        self.rename = rename
+        self.embedder = Embedder(table.encoder, table.dtype) if rename is not None else None
 
     def __call__(self, samples: list[QuestionSample]) -> Batch:
         for sample in samples:
@@ -218,6 +225,10 @@ class Collator:
                 )
         if self.flip_pe_signs:
             samples = flip_pe_signs(samples)
+        table = self.table
+        if self.rename is not None:
+            samples = self.rename(samples)
+            table = table_of(batch_texts(samples) + self.closed_answers, self.embedder, self.table)
         questions = [s.question for s in samples]
         asked = [text for q in questions for text in [q.answer, *q.choices] if text]
         candidates = list(dict.fromkeys(asked + self.closed_answers))
@@ -229,14 +240,14 @@ class Collator:
         answer_index = [position.get(q.answer, -1) for q in questions]
         layouts = self.layouts(self.prompt_inputs(samples)) if self.layouts is not None else {}
         return Batch(
-            question_emb=_vectors(self.table, [q.question for q in questions], samples),
-            candidate_emb=_vectors(self.table, candidates, samples),
+            question_emb=_vectors(table, [q.question for q in questions], samples),
+            candidate_emb=_vectors(table, candidates, samples),
             answer_index=torch.tensor(answer_index, dtype=torch.long),
             choice_index=choice_index,
             choice_target=torch.tensor(
                 [r.index(a) if a in r else -1 for r, a in zip(rows, answer_index)], dtype=torch.long
             ),
-            graphs=graph_batch(samples, self.table, self.model.anchor_time) if self.model.uses_graph_encoder else None,
+            graphs=graph_batch(samples, table, self.model.anchor_time) if self.model.uses_graph_encoder else None,
             records=[record(s) for s in samples],
             **layouts,
         )

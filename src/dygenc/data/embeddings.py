@@ -152,14 +152,24 @@ class Embedder:
 
 
 class LabelTable:
-    """Strings and their vectors, as one matrix: ``index[text]`` is the row of ``vectors``."""
+    """Strings and their vectors, as one matrix: ``index[text]`` is the row of ``vectors``.
+    ``rename_words`` (among ``texts``) are the words label renaming draws from
+    (:mod:`dygenc.data.renaming`)."""
 
-    def __init__(self, encoder: str, texts: list[str], vectors: np.ndarray, dtype: str = "float32"):
+    def __init__(
+        self,
+        encoder: str,
+        texts: list[str],
+        vectors: np.ndarray,
+        dtype: str = "float32",
+        rename_words: Sequence[str] = (),
+    ):
         if len(texts) != len(vectors):
             raise ValueError(f"{len(texts)} texts but {len(vectors)} vectors")
         self.encoder = encoder
         self.dtype = dtype  # what the encoder computed in
         self.texts = texts
+        self.rename_words = list(rename_words)
         self.vectors = torch.from_numpy(np.ascontiguousarray(vectors, dtype=np.float32))
         self.index = {t: i for i, t in enumerate(texts)}
 
@@ -177,7 +187,15 @@ class LabelTable:
         with atomic_dir(out) as tmp:
             save_file({"vectors": self.vectors.numpy()}, tmp / "vectors.safetensors")
             (tmp / "texts.json").write_text(
-                json.dumps({"encoder": self.encoder, "dtype": self.dtype, "dim": self.dim, "texts": self.texts}),
+                json.dumps(
+                    {
+                        "encoder": self.encoder,
+                        "dtype": self.dtype,
+                        "dim": self.dim,
+                        "texts": self.texts,
+                        **({"rename_words": self.rename_words} if self.rename_words else {}),
+                    }
+                ),
                 encoding="utf-8",
             )
 
@@ -186,7 +204,7 @@ class LabelTable:
         path = Path(path)
         meta = load_json(path / "texts.json")
         vectors = load_file(str(path / "vectors.safetensors"))["vectors"]
-        return cls(meta["encoder"], list(meta["texts"]), vectors, meta["dtype"])
+        return cls(meta["encoder"], list(meta["texts"]), vectors, meta["dtype"], meta.get("rename_words", ()))
 
 
 def table_of(texts: Iterable[str], embedder: Embedder, known: LabelTable | None = None) -> LabelTable:

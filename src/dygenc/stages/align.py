@@ -12,7 +12,8 @@ import lightning as L
 from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import LabelTable
-from dygenc.data.shards import closed_answers, shard_info, train_split
+from dygenc.data.renaming import label_renamer
+from dygenc.data.shards import closed_answers, shard_info, train_split, training_vocabulary
 from dygenc.fitting import fit_alignment
 from dygenc.io import write_json
 from dygenc.model.checkpoint import save_alignment
@@ -55,10 +56,16 @@ def run(
         table, data = LabelTable.load(embeddings), shard_info(shards)
         feature_dim = table.dim + data["lap_pe_k"]
         closed = closed_answers(train_split(shards), cfg.closed_answers)
+        relations = training_vocabulary(shards)["relation_labels"] if cfg.rename_actions else ()
+        rename = label_renamer(
+            table.rename_words, "align", cfg.rename_objects, cfg.rename_actions, embeddings, relations, cfg.seed
+        )
         dm = DyGEncDataModule(
             shards,
             batch_size=cfg.batch_size,
-            train_collate=Collator(table, model, max_graphs, flip_pe_signs=cfg.flip_pe_signs, closed_answers=closed),
+            train_collate=Collator(
+                table, model, max_graphs, flip_pe_signs=cfg.flip_pe_signs, closed_answers=closed, rename=rename
+            ),
             val_collate=Collator(table, model, max_graphs, closed_answers=closed),
             shuffle_buffer=cfg.shuffle_buffer,
             episode_batches=cfg.episode_batches,

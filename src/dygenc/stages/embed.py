@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from dygenc.data.embeddings import Embedder, LabelTable
+from dygenc.data.renaming import draw_rename_words
 from dygenc.data.shards import episode_texts, iter_episodes, split_dirs
 from dygenc.io import write_json
 from dygenc.params import EmbedParams, Params
@@ -27,10 +28,12 @@ def main(args: argparse.Namespace, params: Params) -> None:
 
 def run(shards: str | Path, out: str | Path, params: EmbedParams, log: Callable[[str], None] = print) -> dict:
     """Embeds every distinct label, question, answer and choice of every split once (through the
-    cache) and writes the :class:`LabelTable` the model reads."""
+    cache), and ``embed.rename_words`` words for label renaming that the training split never uses,
+    and writes the :class:`LabelTable` the model reads."""
     occurrences = 0
     labels_seen: set[str] = set()
     texts: dict[str, None] = {}
+    training_texts: dict[str, None] = {}
     for split_dir in split_dirs(shards):
         for episode, _ in iter_episodes(split_dir):
             labels, questions = episode_texts(episode)
@@ -38,8 +41,15 @@ def run(shards: str | Path, out: str | Path, params: EmbedParams, log: Callable[
             labels_seen.update(labels)
             texts.update(dict.fromkeys(labels))
             texts.update(dict.fromkeys(questions))
+            if split_dir.name == "train":
+                training_texts.update(dict.fromkeys(labels + questions))
     embedder = Embedder(params.encoder, params.dtype, params.cache_dir, params.batch_size)
-    ordered = sorted(texts)
+    rename_words = (
+        draw_rename_words(embedder.encoder.model.tokenizer.get_vocab(), training_texts, params.rename_words)
+        if params.rename_words
+        else []
+    )
+    ordered = sorted(texts.keys() | set(rename_words))
     vectors = embedder.embed(ordered)
     stats = {
         "encoder": params.encoder,
@@ -50,8 +60,9 @@ def run(shards: str | Path, out: str | Path, params: EmbedParams, log: Callable[
         "texts_encoded": embedder.texts_encoded,
         "cache_hits": len(ordered) - embedder.texts_encoded,
         "dim": int(vectors.shape[1]) if len(ordered) else 0,
+        **({"rename_words": len(rename_words)} if params.rename_words else {}),
     }
-    LabelTable(params.encoder, ordered, vectors, params.dtype).save(out)
+    LabelTable(params.encoder, ordered, vectors, params.dtype, rename_words).save(out)
     log(
         f"embed: {len(labels_seen)} distinct labels for {occurrences} label occurrences, "
         f"{stats['distinct_texts']} distinct strings with questions and answers; "

@@ -13,6 +13,7 @@ from dygenc.data.batch import Collator
 from dygenc.data.datamodule import DyGEncDataModule
 from dygenc.data.embeddings import LabelTable
 from dygenc.data.prompts import PromptBuilder, PromptLayouts
+from dygenc.data.renaming import label_renamer
 from dygenc.data.shards import shard_info, train_split, training_vocabulary
 from dygenc.fitting import fit_resumable
 from dygenc.io import write_json
@@ -68,11 +69,18 @@ def run(
         enable_gradient_checkpointing(model.llm)
     prompts = PromptBuilder(tokenizer, params.model.system_prompt)
     stage1 = start_from_alignment(model, align, table, prompts, train_split(shards)) if align else {"enabled": False}
+    relations = training_vocabulary(shards)["relation_labels"] if t.rename_actions else ()
+    rename = label_renamer(table.rename_words, "train", t.rename_objects, t.rename_actions, embeddings, relations, t.seed)
     datamodule = DyGEncDataModule(
         shards,
         batch_size=t.micro_batch_size,
         train_collate=Collator(
-            table, params.model, runtime.max_graphs, PromptLayouts(prompts, ["answer"]), flip_pe_signs=t.flip_pe_signs
+            table,
+            params.model,
+            runtime.max_graphs,
+            PromptLayouts(prompts, ["answer"]),
+            flip_pe_signs=t.flip_pe_signs,
+            rename=rename,
         ),
         val_collate=Collator(table, params.model, runtime.max_graphs, PromptLayouts(prompts, ["answer", "prompt"])),
         shuffle_buffer=t.shuffle_buffer,
