@@ -234,3 +234,27 @@ def test_no_test_string_reaches_the_trained_weights(params, prepared, tmp_path):
         run_train(params, data, folder)
         folders.append(folder)
     assert_same_weights(*folders)
+
+
+def test_both_stages_train_with_renamed_labels_and_repeat_bit_for_bit(params, prepared, tmp_path):
+    """Label renaming in both stages (objects and actions), over a table with rename words: the
+    renamed strings are embedded on the fly, and two runs still give the same weights."""
+    from safetensors.torch import load_file
+
+    from dygenc.stages import embed as embed_stage
+
+    params.embed.rename_words = 300
+    for section in (params.align, params.train):
+        section.rename_objects, section.rename_actions = 0.5, 0.5
+    embeddings = tmp_path / "renamed-embeddings"
+    embed_stage.run(prepared["shards"], embeddings, params.embed, log=lambda _: None)
+    data = {"shards": prepared["shards"], "embeddings": embeddings}
+    for name in ("first", "second"):
+        align_stage.run(params, str(data["shards"]), str(embeddings), tmp_path / name / "align")
+        run_train(params, data, tmp_path / name)
+    assert_same_weights(tmp_path / "first", tmp_path / "second")
+    params.align.rename_objects = params.align.rename_actions = 0.0
+    plain = tmp_path / "plain"
+    align_stage.run(params, str(prepared["shards"]), str(prepared["embeddings"]), plain / "align")
+    one, two = (load_file(str(folder / "align" / "graph_path.safetensors")) for folder in (tmp_path / "first", plain))
+    assert any(not bool((one[k] == two[k]).all()) for k in one)  # renaming changed what stage 1 learned
