@@ -66,6 +66,46 @@ def test_label_contexts_say_what_each_label_is_seen_with_on_the_persons_edges():
 def test_greedy_pairs_take_the_most_similar_pair_first_and_each_side_once():
     similarity = np.array([[0.9, 0.8], [0.95, 0.1], [0.2, 0.3]])
     assert pair_greedily(similarity) == [(1, 0), (0, 1)]
+    # columns of one group (training actions of one verb) count as one column
+    similarity = np.array([[0.9, 0.8, 0.1], [0.85, 0.7, 0.2]])
+    assert pair_greedily(similarity) == [(0, 0), (1, 1)]
+    assert pair_greedily(similarity, ["turn", "turn", "take"]) == [(0, 0), (1, 2)]
+
+
+def test_no_two_unseen_actions_take_one_verb_nor_the_verb_of_an_action_the_episode_keeps(embedder):
+    """*plug in* and *repair* would both take a *turn* (*turn on*, *turn*): the answer's verb could
+    not tell back which; nor may an unseen action take a verb the episode's own *open* has."""
+    vocabulary = {
+        "object_contexts": {**OBJECTS, "lamp": ["near", "turn on", "turn"]},
+        "action_contexts": {
+            **ACTIONS,
+            "turn on": ["lamp", "touching"],
+            "turn": ["lamp", "touching"],
+            "open up": ["door"],
+        },
+        "relation_labels": RELATIONS,
+    }
+    nodes = ("person", "lamp", "door")
+    frames = [
+        Frame("0", 0.0, Graph(nodes, ((0, 1, "touching, plug in"), (0, 2, "open")))),
+        Frame("1", 1.0, Graph(nodes, ((0, 1, "touching, repair"), (0, 2, "open up now")))),
+    ]
+    actions = translator(embedder, config=vocabulary).translation(frames).actions
+    verbs = [known.split()[0] for known in actions.values()]
+    assert set(actions) == {"plug in", "repair", "open up now"}
+    assert len(verbs) == len(set(verbs)) and "open" not in verbs
+
+
+def test_an_unseen_particle_verb_is_renamed_whole_in_the_texts():
+    from dygenc.data.graphs import rename_text
+    from dygenc.data.renaming import renamed_words
+
+    words = renamed_words({"extension cord": "bag"}, {"plug in": "turn on"}, whole_actions=True)
+    assert rename_text("Right after plugging in the extension cord?", words) == "Right after turning on the bag?"
+    assert rename_text("Did they plug in the extension cord?", words) == "Did they turn on the bag?"
+    assert rename_text("They plugged the extension cord in.", words) == "They turned the bag in."
+    # renaming (training augmentation) changes the verb alone: the text's particle stays, as on the edge
+    assert rename_text("Plugging in the cord.", renamed_words({}, {"plug in": "grab"})) == "Grabbing in the cord."
 
 
 def test_what_every_label_is_seen_with_weighs_nothing_and_a_rare_item_much():
@@ -157,10 +197,10 @@ def test_switched_off_it_leaves_the_episode_as_it_is(embedder):
 
 def test_renaming_a_sample_renames_labels_whole_words_and_every_form_of_a_verb():
     from dygenc.data.graphs import rename_text
-    from dygenc.translation import rename_sample
+    from dygenc.data.renaming import rename_sample
 
     sample = wiping()
-    renamed = rename_sample(sample, {"book": "box"}, {"sip": "drink"})
+    renamed = rename_sample(sample, {"book": "box"}, {"sip": "drink"}, whole_actions=True)
     assert renamed.frames[0].graph.nodes == ("person", "whiteboard", "mug", "box")
     assert renamed.frames[1].graph.edges[0] == (0, 2, "holding, drinking_from, drink")
     assert renamed.question.answer == "Drank from the mug."  # the past of sip becomes the past of drink

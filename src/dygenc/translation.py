@@ -34,17 +34,14 @@ import numpy as np
 
 from dygenc.data.embeddings import Embedder
 from dygenc.data.graphs import (
-    EDGE_LABEL_SEPARATOR,
     Frame,
-    Graph,
     episode_labels,
-    inflect_like,
     label_contexts,
     normalize_answer,
     rename_text,
-    verb_forms,
     verb_lemmas,
 )
+from dygenc.data.renaming import rename_sample, renamed_words
 from dygenc.data.shards import QuestionSample
 from dygenc.grounding import ARTICLES, GroundedAnswer, Grounder, LabelAttention, Match, with_verb
 from dygenc.params import TranslationParams
@@ -52,54 +49,18 @@ from dygenc.params import TranslationParams
 PARTICLES = frozenset({"down", "up", "on", "onto", "off", "in", "into", "out", "from", "through", "at", "with", "away"})
 
 
-def renamed_words(objects: dict[str, str], actions: dict[str, str]) -> dict[str, str]:
-    """The words a text is renamed by: each label of ``objects`` and every form of each verb of
-    ``actions`` (to the new verb's form of the same inflection, as grounding inflects: the past
-    where a form is ambiguous)."""
-    words = dict(objects)
-    for old, new in actions.items():
-        words.update({form: inflect_like(new, form) for form in verb_forms(old.split()[0])})
-    return words
-
-
-def rename_sample(sample: QuestionSample, objects: dict[str, str], actions: dict[str, str]) -> QuestionSample:
-    """One question with its node labels (``objects``) and actions (``actions``) renamed in its
-    graphs, question, answer and choices (times and structure unchanged, so its Laplacian PE stays
-    valid). A renamed action's new label replaces the old one whole on the edges (*set down* →
-    *put*); in the texts every form of the old verb takes the new verb's form of the same
-    inflection (:func:`renamed_words`)."""
-    words = renamed_words(objects, actions)
-
-    def graph(g: Graph) -> Graph:
-        if not actions:
-            return Graph(tuple(objects.get(n, n) for n in g.nodes), g.edges)
-        edges = tuple(
-            (s, d, EDGE_LABEL_SEPARATOR.join(actions.get(p, p) for p in label.split(EDGE_LABEL_SEPARATOR)))
-            for s, d, label in g.edges
-        )
-        return Graph(tuple(objects.get(n, n) for n in g.nodes), edges)
-
-    q = sample.question
-    question = dataclasses.replace(
-        q,
-        question=rename_text(q.question, words),
-        answer=rename_text(q.answer, words) if q.answer else q.answer,
-        choices=[rename_text(c, words) for c in q.choices],
-    )
-    frames = [Frame(f.frame_id, f.t, graph(f.graph)) for f in sample.frames]
-    return dataclasses.replace(sample, frames=frames, question=question)
-
-
-def pair_greedily(similarity: np.ndarray) -> list[tuple[int, int]]:
-    """(row, column) pairs of a [rows, columns] similarity matrix, each row and column at most once,
-    the most similar pair first."""
-    pairs, rows, columns = [], set(), set()
+def pair_greedily(similarity: np.ndarray, groups: Sequence[str] | None = None) -> list[tuple[int, int]]:
+    """(row, column) pairs of a [rows, columns] similarity matrix, each row at most once and each
+    column, or with ``groups`` (one name per column) each group of columns, at most once, the most
+    similar pair first."""
+    groups = list(groups) if groups is not None else list(range(similarity.shape[1]))
+    pairs, rows, used = [], set(), set()
     for flat in np.argsort(-similarity, axis=None, kind="stable"):
         row, column = divmod(int(flat), similarity.shape[1])
-        if row not in rows and column not in columns:
+        if row not in rows and groups[column] not in used:
             pairs.append((row, column))
             rows.add(row)
-            columns.add(column)
+            used.add(groups[column])
     return pairs
 
 
@@ -123,10 +84,10 @@ class Translation:
         """The question in training labels: graphs, question, answer and choices."""
         if not self:
             return sample
-        renamed = rename_sample(sample, self.objects, self.actions)
+        renamed = rename_sample(sample, self.objects, self.actions, whole_actions=True)
         if not (self.choice_objects or self.choice_actions):
             return renamed
-        words = renamed_words(self.choice_objects, self.choice_actions)
+        words = renamed_words(self.choice_objects, self.choice_actions, whole_actions=True)
         choices = [rename_text(c, words) for c in renamed.question.choices]
         return dataclasses.replace(renamed, question=dataclasses.replace(renamed.question, choices=choices))
 
@@ -221,13 +182,13 @@ class Translator:
         objects, actions = label_contexts(frames, self.relations)
         labels = episode_labels(frames) if self.objects else []
         own_objects = self._pair({label: objects.get(label, set()) for label in labels}, self.objects)
-        own_actions = self._pair(actions if self.actions else {}, self.actions)
+        own_actions = self._pair(actions if self.actions else {}, self.actions, by_verb=True)
         outside_objects, outside_verbs = self._outside(choices, labels, actions) if self.params.choices else ({}, {})
         return Translation(
             own_objects,
             own_actions,
             self._pair(outside_objects, self.objects, taken={*labels, *own_objects.values()}),
-            self._pair(outside_verbs, self.actions, taken={*actions, *own_actions.values()}),
+            self._pair(outside_verbs, self.actions, taken={*actions, *own_actions.values()}, by_verb=True),
             frozenset(label for label in labels if label not in own_objects),
         )
 
@@ -259,12 +220,20 @@ class Translator:
                 objects[label] = set()
         return objects, verbs
 
-    def _pair(self, seen: dict[str, set[str]], known: Vocabulary, taken: Collection[str] = ()) -> dict[str, str]:
+    def _pair(
+        self, seen: dict[str, set[str]], known: Vocabulary, taken: Collection[str] = (), by_verb: bool = False
+    ) -> dict[str, str]:
         """Each label of ``seen`` (label -> what the episode shows it with) that ``known`` lacks to a
         distinct known label neither ``seen`` nor ``taken`` holds: the best pairs first by cosine +
-        ``translation.context_weight`` x :meth:`Vocabulary.fit`."""
+        ``translation.context_weight`` x :meth:`Vocabulary.fit`. With ``by_verb`` (actions) a verb
+        is one label, its particles aside: no two unseen actions take *turn* and *turn on*, nor one
+        the verb of an action the episode keeps, so that an answer's verb tells back one action."""
         unseen = [label for label in seen if label not in known.contexts]
-        free = [label for label in known.contexts if label not in seen and label not in taken]
+        if by_verb:
+            kept = {label.split()[0] for label in [*seen, *taken] if label not in unseen}
+            free = [label for label in known.contexts if label.split()[0] not in kept]
+        else:
+            free = [label for label in known.contexts if label not in seen and label not in taken]
         if not unseen or not free:
             return {}
         vectors = self.embedder.embed([*unseen, *free])
@@ -274,7 +243,8 @@ class Translator:
             score = score + self.params.context_weight * np.array(
                 [[known.fit(seen[u], k) for k in free] for u in unseen]
             )
-        return {unseen[i]: free[j] for i, j in pair_greedily(score)}
+        groups = [label.split()[0] for label in free] if by_verb else None
+        return {unseen[i]: free[j] for i, j in pair_greedily(score, groups)}
 
 
 class Vocabulary:

@@ -52,16 +52,36 @@ def is_verb(word: str) -> bool:
     return word in verb_lemmas(word) and bool(getAllInflections(word, "VERB").get("VBD"))
 
 
-def rename_sample(sample: QuestionSample, objects: dict[str, str], actions: dict[str, str]) -> QuestionSample:
-    """One question with its node labels (``objects``) and actions (``actions``: action -> a verb)
-    renamed in its graphs, question, answer and choices; times and structure stay, so its Laplacian
-    PE stays valid. A renamed action's first word is the new verb and its particle stays (*switch
-    on* -> *grab on*); in the texts every form of the old verb takes the new verb's form of the same
-    inflection (the past where a form is ambiguous, as grounding inflects)."""
+def renamed_words(objects: dict[str, str], actions: dict[str, str], whole_actions: bool = False) -> dict[str, str]:
+    """The words a text is renamed by: each label of ``objects``, and every form of each old verb of
+    ``actions`` to the new verb's form of the same inflection (as grounding inflects: the past
+    where a form is ambiguous). With ``whole_actions`` the new label takes the old one's place whole:
+    every form of the old verb with its particle becomes the new label so inflected (*plugging in*
+    -> *turning on*), and the verb without its particle (*plugged the cord in*) the new verb alone;
+    else only the verb changes and the text's particle stays (*switching on* -> *grabbing on*)."""
     words = dict(objects)
     for old, new in actions.items():
-        words.update({form: inflect_like(new, form) for form in verb_forms(old.split()[0])})
-    edges = {old: " ".join([new, *old.split()[1:]]) for old, new in actions.items()}
+        verb, *particle = old.split()
+        for form in verb_forms(verb):
+            if whole_actions and particle:
+                words[" ".join([form, *particle])] = inflect_like(new, form)
+                words[form] = inflect_like(new.split()[0], form)
+            else:
+                words[form] = inflect_like(new if whole_actions else new.split()[0], form)
+    return words
+
+
+def rename_sample(
+    sample: QuestionSample, objects: dict[str, str], actions: dict[str, str], whole_actions: bool = False
+) -> QuestionSample:
+    """One question with its node labels (``objects``) and actions (``actions``: old -> new)
+    renamed in its graphs, question, answer and choices; times and structure stay, so its Laplacian
+    PE stays valid. On the edges a renamed action's first word becomes the new verb and its
+    particle stays (*switch on* -> *grab on*: renaming), or with ``whole_actions`` the new label
+    replaces the old one whole (*set down* -> *put*: translation into training actions); the texts
+    follow (:func:`renamed_words`)."""
+    words = renamed_words(objects, actions, whole_actions)
+    edges = {old: new if whole_actions else " ".join([new, *old.split()[1:]]) for old, new in actions.items()}
 
     def graph(g: Graph) -> Graph:
         renamed = tuple(

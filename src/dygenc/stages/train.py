@@ -70,7 +70,9 @@ def run(
     prompts = PromptBuilder(tokenizer, params.model.system_prompt)
     stage1 = start_from_alignment(model, align, table, prompts, train_split(shards)) if align else {"enabled": False}
     relations = training_vocabulary(shards)["relation_labels"] if t.rename_actions else ()
-    rename = label_renamer(table.rename_words, "train", t.rename_objects, t.rename_actions, embeddings, relations, t.seed)
+    rename = label_renamer(
+        table.rename_words, "train", t.rename_objects, t.rename_actions, embeddings, relations, t.seed
+    )
     datamodule = DyGEncDataModule(
         shards,
         batch_size=t.micro_batch_size,
