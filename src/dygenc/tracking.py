@@ -27,9 +27,12 @@ def tracking_uri(cfg: MLflowParams) -> str:
     return uri
 
 
-def artifact_location() -> str:
-    """Artifacts of new experiments in ./mlartifacts beside a local SQLite store."""
-    return (Path.cwd() / "mlartifacts").resolve().as_uri()
+def artifact_location(cfg: MLflowParams) -> str | None:
+    """Artifacts of new experiments in ``mlartifacts`` beside a local SQLite store, wherever the
+    process runs (a DVC experiment runs in a temporary copy of the project that it then deletes);
+    ``None`` for a tracking server, which has its own."""
+    uri, prefix = tracking_uri(cfg), "sqlite:///"
+    return (Path(uri[len(prefix) :]).parent / "mlartifacts").as_uri() if uri.startswith(prefix) else None
 
 
 def ensure_experiment(cfg: MLflowParams) -> str:
@@ -43,7 +46,7 @@ def ensure_experiment(cfg: MLflowParams) -> str:
     if experiment is None:
         try:
             return client.create_experiment(
-                cfg.experiment, artifact_location=artifact_location(), tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING}
+                cfg.experiment, artifact_location=artifact_location(cfg), tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING}
             )
         except MlflowException:  # another process created it in the meantime
             experiment = client.get_experiment_by_name(cfg.experiment)
