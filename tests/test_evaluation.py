@@ -279,3 +279,16 @@ def test_multiple_choice_adds_the_graph_paths_attention_on_the_label_a_choice_na
     assert choice_scores(model, batch, None, samples, shares, 0.0) == [0, 0]
     assert choice_scores(model, batch, None, samples, shares, 1.0) == [1, 1]
     assert choice_scores(model, batch, None, samples, None, 1.0) == [0, 0]  # no attention: the LLM alone
+
+
+def test_figures_for_a_run_the_store_lacks_stay_in_the_files(tiny_params, tmp_path):
+    """A model trained elsewhere, or evaluated into a store of its own: nothing to log into."""
+    from dygenc.stages.evaluate import log_to_mlflow
+
+    tiny_params.mlflow.tracking_uri = f"sqlite:///{tmp_path}/mlflow.db"
+    said = []
+    result = {"mlflow_run_id": "0123456789abcdef", "split": "test"}
+    log_to_mlflow(tiny_params, result, str(tmp_path / "eval.json"), tmp_path / "p.jsonl", "shards", "star", said.append)
+    assert said == [
+        f"evaluate: sqlite:///{tmp_path}/mlflow.db has no run 0123456789abcdef (the model's training run): the figures are in the files alone"
+    ]

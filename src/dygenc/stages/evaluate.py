@@ -93,7 +93,7 @@ def run(
         write_json(summary, headline(result, config.get("train", {}), time.perf_counter() - start))
     if plots:
         write_plots(Path(plots), result, params)
-    log_to_mlflow(params, result, metrics, Path(out) / "predictions.jsonl", shards, config.get("dataset", "data"))
+    log_to_mlflow(params, result, metrics, Path(out) / "predictions.jsonl", shards, config.get("dataset", "data"), log)
     reported = result[splits[0]]
     log(
         f"evaluate {splits[0]}: "
@@ -104,15 +104,24 @@ def run(
 
 
 def log_to_mlflow(
-    params: Params, result: dict, metrics_path: str, predictions: Path, shards: str, dataset: str
+    params: Params, result: dict, metrics_path: str, predictions: Path, shards: str, dataset: str, log=print
 ) -> None:
-    """The figures, the evaluated data and the files, into the model's training run."""
+    """The figures, the evaluated data and the files, into the model's training run, where the
+    tracking store holds it (a model trained elsewhere, or a store of its own for a variant's
+    figures: the files alone)."""
     run_id = result.get("mlflow_run_id")
     if not run_id:
         return
+    from mlflow.exceptions import MlflowException
     from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri(params.mlflow))
+    uri = tracking_uri(params.mlflow)
+    client = MlflowClient(uri)
+    try:
+        client.get_run(run_id)
+    except MlflowException:
+        log(f"evaluate: {uri} has no run {run_id} (the model's training run): the figures are in the files alone")
+        return
     log_datasets(client, run_id, shards, dataset, {result["split"]: "evaluation"})
     for name, value in mlflow_metrics(result).items():
         client.log_metric(run_id, name, value)
