@@ -147,7 +147,13 @@ class LabelRenamer:
 
 
 def label_renamer(
-    words: Sequence[str], section: str, objects: float, actions: float, embeddings: str, relations=(), seed: int = 0
+    words: Sequence[str],
+    section: str,
+    objects: float,
+    actions: float,
+    embeddings: str,
+    relations: Collection[str] = (),
+    seed: int = 0,
 ) -> LabelRenamer | None:
     """The renamer a stage's ``section`` (``align`` / ``train``) asks for with its ``rename_objects``
     and ``rename_actions`` shares, drawing from the label table's ``words``; ``None`` when both are
