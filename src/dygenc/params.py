@@ -281,10 +281,9 @@ class Params:
             raise ParamsError(f"grounding.copy_weight must be within [0, 1), got {self.grounding.copy_weight}")
         for section in ("align", "train"):
             for key in ("rename_objects", "rename_actions"):
-                if not 0.0 <= getattr(getattr(self, section), key) <= 1.0:
-                    raise ParamsError(
-                        f"{section}.{key} is a share of episodes within [0, 1], got {getattr(getattr(self, section), key)}"
-                    )
+                share = getattr(getattr(self, section), key)
+                if not 0.0 <= share <= 1.0:
+                    raise ParamsError(f"{section}.{key} is a share of episodes within [0, 1], got {share}")
         for key in ("episode_short_share", "episode_perceived_share"):
             if not 0.0 <= getattr(self.sample, key) <= 1.0:
                 raise ParamsError(f"sample.{key} must be within [0, 1], got {getattr(self.sample, key)}")

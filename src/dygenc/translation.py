@@ -228,12 +228,10 @@ class Translator:
         ``translation.context_weight`` x :meth:`Vocabulary.fit`. With ``by_verb`` (actions) a verb
         is one label, its particles aside: no two unseen actions take *turn* and *turn on*, nor one
         the verb of an action the episode keeps, so that an answer's verb tells back one action."""
+        key = (lambda label: label.split()[0]) if by_verb else (lambda label: label)
         unseen = [label for label in seen if label not in known.contexts]
-        if by_verb:
-            kept = {label.split()[0] for label in [*seen, *taken] if label not in unseen}
-            free = [label for label in known.contexts if label.split()[0] not in kept]
-        else:
-            free = [label for label in known.contexts if label not in seen and label not in taken]
+        kept = {key(label) for label in [*seen, *taken] if label not in unseen}
+        free = [label for label in known.contexts if key(label) not in kept]
         if not unseen or not free:
             return {}
         vectors = self.embedder.embed([*unseen, *free])
@@ -243,8 +241,7 @@ class Translator:
             score = score + self.params.context_weight * np.array(
                 [[known.fit(seen[u], k) for k in free] for u in unseen]
             )
-        groups = [label.split()[0] for label in free] if by_verb else None
-        return {unseen[i]: free[j] for i, j in pair_greedily(score, groups)}
+        return {unseen[i]: free[j] for i, j in pair_greedily(score, [key(label) for label in free])}
 
 
 class Vocabulary:

@@ -65,9 +65,7 @@ def renamed_words(objects: dict[str, str], actions: dict[str, str], whole_action
         for form in verb_forms(verb):
             if whole_actions and particle:
                 words[" ".join([form, *particle])] = inflect_like(new, form)
-                words[form] = inflect_like(new.split()[0], form)
-            else:
-                words[form] = inflect_like(new if whole_actions else new.split()[0], form)
+            words[form] = inflect_like(new if whole_actions and not particle else new.split()[0], form)
     return words
 
 
@@ -134,7 +132,7 @@ class LabelRenamer:
         for sample in samples:
             episode = sample.episode_id
             if episode not in renamings:
-                objects = actions = {}
+                objects, actions = {}, {}
                 if self.objects and np.random.random() < self.objects:
                     objects = self._draw(self.words, episode, episode_labels(sample.frames))
                 if self.actions and np.random.random() < self.actions:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from dygenc.data.embeddings import Embedder, LabelTable
 from dygenc.data.renaming import draw_rename_words
-from dygenc.data.shards import episode_texts, iter_episodes, split_dirs
+from dygenc.data.shards import episode_texts, iter_episodes, split_dirs, train_split
 from dygenc.io import write_json
 from dygenc.params import EmbedParams, Params
 
@@ -41,7 +41,7 @@ def run(shards: str | Path, out: str | Path, params: EmbedParams, log: Callable[
             labels_seen.update(labels)
             texts.update(dict.fromkeys(labels))
             texts.update(dict.fromkeys(questions))
-            if split_dir.name == "train":
+            if split_dir == Path(train_split(shards)):
                 training_texts.update(dict.fromkeys(labels + questions))
     embedder = Embedder(params.encoder, params.dtype, params.cache_dir, params.batch_size)
     rename_words = (

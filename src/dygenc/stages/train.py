@@ -69,9 +69,15 @@ def run(
         enable_gradient_checkpointing(model.llm)
     prompts = PromptBuilder(tokenizer, params.model.system_prompt)
     stage1 = start_from_alignment(model, align, table, prompts, train_split(shards)) if align else {"enabled": False}
-    relations = training_vocabulary(shards)["relation_labels"] if t.rename_actions else ()
+    vocabulary = training_vocabulary(shards)  # one pass over the training split: the renamer's relations, the config
     rename = label_renamer(
-        table.rename_words, "train", t.rename_objects, t.rename_actions, embeddings, relations, t.seed
+        table.rename_words,
+        "train",
+        t.rename_objects,
+        t.rename_actions,
+        embeddings,
+        vocabulary["relation_labels"],
+        t.seed,
     )
     datamodule = DyGEncDataModule(
         shards,
@@ -111,7 +117,7 @@ def run(
         "text_encoder_dtype": table.dtype,
         "lap_pe_k": data["lap_pe_k"],
         "dataset": data["dataset"],
-        **training_vocabulary(shards),
+        **vocabulary,
         "mlflow_run_id": fitted.logger.run_id,
         "train": result,
     }
