@@ -85,6 +85,7 @@ stages:
       - model.temporal_encoding
       - model.time_scale
       - model.anchor_time
+      - model.edge_durations
       - model.sequence_encoder
       - model.num_query_tokens
       - model.graph_dim

@@ -7,6 +7,7 @@ from dygenc.data.graphs import (
     GraphBuilder,
     Question,
     assemble_episode,
+    edge_durations,
     normalize_answer,
     normalize_times,
     select_frames,
@@ -67,6 +68,34 @@ def test_select_frames_drops_empty_and_consecutive_duplicates_but_keeps_times():
     assert [f.frame_id for f in kept] == ["1", "8", "9"]
     assert [f.t for f in kept] == [1, 8, 9]
     assert (counts.frames_seen, counts.empty_frames, counts.duplicate_frames) == (6, 1, 2)
+
+
+def test_edge_durations_are_the_runs_of_each_edges_action_and_pair_in_the_sequences_times():
+    nodes = ("person", "cup", "shelf")
+    frames = [
+        Frame(str(k), t, graph(edges, nodes))
+        for k, (t, edges) in enumerate(
+            [
+                (0.0, [(0, 1, "looking at, holding, take"), (0, 2, "behind")]),
+                (0.2, [(0, 1, "not looking at, holding, take"), (0, 2, "in front of, tidy")]),
+                (0.3, [(0, 1, "holding"), (0, 2, "touching, tidy")]),
+                (0.7, [(0, 2, "touching, tidy")]),
+                (1.0, [(0, 1, "holding, put")]),
+            ]
+        )
+    ]
+    runs = edge_durations(frames, [f.t for f in frames])
+    # take lasts from 0.0 to 0.3, the first frame without it, though the rest of its label changes;
+    # the person and the cup are joined from 0.0 until 0.7, where the cup is gone
+    assert runs[0] == [pytest.approx((0.3, 0.0, 0.7)), (0.0, 0.0, 1.0)]
+    assert runs[1] == [pytest.approx((0.3, 0.0, 0.7)), pytest.approx((0.8, 0.0, 1.0))]
+    assert runs[2] == [pytest.approx((0.0, 0.0, 0.7)), pytest.approx((0.8, 0.0, 1.0))]
+    # tidy lasts from 0.2 to the next frame without it; put is still going at the last frame
+    assert runs[3] == [pytest.approx((0.8, 0.0, 1.0))]
+    assert runs[4] == [pytest.approx((0.0, 1.0, 0.0))]
+    # a run is a time: the same frames further apart last longer, whatever their number
+    stretched = edge_durations(frames, [f.t * 0.5 for f in frames])
+    assert stretched[0][0] == pytest.approx((0.15, 0.0, 0.35))
 
 
 def test_normalize_times_maps_first_to_zero_last_to_one_and_single_to_zero():

@@ -50,7 +50,7 @@ def test_component_shapes():
     edge_index = torch.tensor([[0, 0, 1, 4, 5], [1, 2, 2, 3, 6]])
     batch = torch.tensor([0, 0, 0, 1, 1, 2, 2])
     for pooling in ("mean", "attention"):
-        gnn = GraphTransformer(in_dim=12, hidden_dim=16, out_dim=8, layers=3, heads=2, dropout=0.1, pooling=pooling)
+        gnn = GraphTransformer(in_dim=12, edge_dim=12, hidden_dim=16, out_dim=8, layers=3, heads=2, dropout=0.1, pooling=pooling)
         assert gnn.eval()(x, edge_index, edge_attr, batch, num_graphs=3).shape == (3, 8)
     tokens, t = torch.randn(2, 5, 8), torch.rand(2, 5)
     for kind in ("none", "rope", "ape", "te"):
@@ -64,7 +64,7 @@ def test_component_shapes():
 
 def test_unknown_choices_are_errors_in_the_components_too():
     with pytest.raises(ParamsError, match=r"model.gnn.pooling='max' is not valid; choose one of: mean, attention"):
-        GraphTransformer(in_dim=4, hidden_dim=4, out_dim=4, layers=1, heads=1, dropout=0.0, pooling="max")
+        GraphTransformer(in_dim=4, edge_dim=4, hidden_dim=4, out_dim=4, layers=1, heads=1, dropout=0.0, pooling="max")
     with pytest.raises(ParamsError, match=r"model.projector='linear' is not valid; choose one of: mlp, aligned"):
         Projector(in_dim=4, out_dim=4, hidden_dim=4, kind="linear")
     with pytest.raises(ParamsError, match=r"model.temporal_encoding='sin' is not valid; choose one of: none, rope"):
@@ -591,10 +591,12 @@ def test_a_copy_prior_decodes_the_same_on_both_paths_and_turns_a_label_into_the_
     batch = small_batch(data, reference, prompts, n=4)
     stops = prompts.stop_ids
     plain = reference.generate(batch, 8, stops, prompts.pad_id, loop=False).tolist()
-    # per row two labels: its own answer's first tokens (weighed little) and another (weighed most)
+    # per row two labels: its own answer's first tokens (weighed almost nothing) and another
+    # (weighed almost all): the whole copy weight moves what the LLM gives the two starts onto the
+    # other label's, which then outweighs every token, however flat the untrained LLM's distribution
     end = prompts.turn_end_ids[:1]
     labels = [[[*row[:2], *end], [row[0] + 1, row[0] + 2, *end]] for row in plain]
-    prior = CopyPrior(labels, labels, [[0.1, 0.9]] * len(plain), 0.95)
+    prior = CopyPrior(labels, labels, [[0.001, 0.999]] * len(plain), 1.0)
     want = reference.generate(batch, 8, stops, prompts.pad_id, loop=False, copy=prior)
     assert [row[0] for row in want.tolist()] == [row[0] + 1 for row in plain]
     fast, _, _ = load_model(tmp_path / "model", "eager", merge_lora=True)

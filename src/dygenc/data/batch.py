@@ -17,7 +17,7 @@ from torch import Tensor
 
 from dygenc.data.clauses import clause_texts, split_anchor
 from dygenc.data.embeddings import Embedder, LabelTable, table_of
-from dygenc.data.graphs import episode_labels, textualize
+from dygenc.data.graphs import EDGE_DURATION_FEATURES, edge_durations, episode_labels, textualize
 from dygenc.data.prompts import AnswerDrafts, Continuations, PromptInput, PromptLayouts, TokenBatch
 from dygenc.data.renaming import LabelRenamer
 from dygenc.data.shards import QuestionSample
@@ -30,12 +30,13 @@ class GraphBatch:
     """The G distinct graphs of a batch (N nodes, E edges in all) and each question's sequence of them.
 
     Node features are the label's text embedding followed by its Laplacian PE; edge features are the
-    label's embedding zero-padded to the same width.
+    label's embedding zero-padded to the same width, followed, with ``model.edge_durations``, by the
+    edge's :func:`~dygenc.data.graphs.edge_durations` in its question's sequence.
     """
 
     x: Tensor  # [N, F]
     edge_index: Tensor  # [2, E], batch-wide node ids
-    edge_attr: Tensor  # [E, F]
+    edge_attr: Tensor  # [E, F] (F + EDGE_DURATION_FEATURES with the edge durations)
     node_graph: Tensor  # [N] graph of each node
     sequence: Tensor  # [B, m] graph of each question's i-th key frame, -1 past the question's last
     t_norm: Tensor  # [B, m] normalized original time of that frame (0 past the last)
@@ -123,21 +124,31 @@ def flip_pe_signs(samples: Sequence[QuestionSample]) -> list[QuestionSample]:
     return out
 
 
-def graph_batch(samples: Sequence[QuestionSample], table: LabelTable, anchors: bool = False) -> GraphBatch:
+def graph_batch(
+    samples: Sequence[QuestionSample], table: LabelTable, anchors: bool = False, durations: bool = False
+) -> GraphBatch:
     """Each distinct graph of the batch once (an episode's questions share their key frames), the
     Laplacian PE of its first question, and every question's sequence of them; with ``anchors``, the
-    embeddings of each question's head and anchor clauses too."""
+    embeddings of each question's head and anchor clauses too; with ``durations``, each edge's
+    durations in its question's sequence (a graph whose edges last otherwise in another question's
+    frames is another graph)."""
     graph_of: dict[tuple, int] = {}
     first_node: list[int] = []  # of each distinct graph
     slot_nodes, slot_index = [], []
-    node_labels, edge_labels, pes, edges, node_graph = [], [], [], [], []
+    node_labels, edge_labels, pes, edges, node_graph, edge_times = [], [], [], [], [], []
+    runs: dict[tuple, list] = {}  # questions that read the same frames share their durations
     m = max(len(s.frames) for s in samples)
     sequence = torch.full((len(samples), m), -1, dtype=torch.long)
     t_norm = torch.zeros((len(samples), m), dtype=torch.float32)
     offset = 0
     for b, sample in enumerate(samples):
+        if durations:
+            frames_read = (sample.episode_id, *(f.frame_id for f in sample.frames))
+            if frames_read not in runs:
+                runs[frames_read] = edge_durations(sample.frames, sample.t_norm)
         for slot, (frame, pe, t) in enumerate(zip(sample.frames, sample.lap_pe, sample.t_norm)):
-            key = _graph_key(sample, slot)
+            times = tuple(runs[frames_read][slot]) if durations else ()
+            key = (*_graph_key(sample, slot), times)
             graph = frame.graph
             if key not in graph_of:
                 graph_of[key] = len(graph_of)
@@ -146,6 +157,7 @@ def graph_batch(samples: Sequence[QuestionSample], table: LabelTable, anchors: b
                 node_graph += [graph_of[key]] * len(graph.nodes)
                 pes.append(pe)
                 edge_labels += [label for _, _, label in graph.edges]
+                edge_times += times
                 edges += [(s + offset, d + offset) for s, d, _ in graph.edges]
                 offset += len(graph.nodes)
             sequence[b, slot] = graph_of[key]
@@ -165,7 +177,16 @@ def graph_batch(samples: Sequence[QuestionSample], table: LabelTable, anchors: b
     return GraphBatch(
         x=torch.cat([_vectors(table, node_labels, samples), pe], dim=1),
         edge_index=torch.tensor(edges, dtype=torch.long).reshape(-1, 2).t().contiguous(),
-        edge_attr=torch.cat([_vectors(table, edge_labels, samples), torch.zeros(len(edge_labels), pe.shape[1])], dim=1),
+        edge_attr=torch.cat(
+            [
+                _vectors(table, edge_labels, samples),
+                torch.zeros(len(edge_labels), pe.shape[1]),
+                torch.tensor(edge_times, dtype=torch.float32).reshape(
+                    len(edge_labels), EDGE_DURATION_FEATURES if durations else 0
+                ),
+            ],
+            dim=1,
+        ),
         node_graph=torch.tensor(node_graph, dtype=torch.long),
         sequence=sequence,
         t_norm=t_norm,
@@ -247,7 +268,11 @@ class Collator:
             choice_target=torch.tensor(
                 [r.index(a) if a in r else -1 for r, a in zip(rows, answer_index)], dtype=torch.long
             ),
-            graphs=graph_batch(samples, table, self.model.anchor_time) if self.model.uses_graph_encoder else None,
+            graphs=(
+                graph_batch(samples, table, self.model.anchor_time, self.model.edge_durations)
+                if self.model.uses_graph_encoder
+                else None
+            ),
             records=[record(s) for s in samples],
             **layouts,
         )

@@ -2,7 +2,8 @@
 
 One graph builder (:class:`GraphBuilder`) turns a frame's objects and labelled relations into a
 :class:`Graph`; one preprocessing function (:func:`select_frames`) applies the paper's rules (drop
-empty graphs, drop consecutive duplicates, keep original times, normalize per question). What the
+empty graphs, drop consecutive duplicates, keep original times, normalize per question), and
+:func:`edge_durations` reads how long each edge lasts off the kept frames' times. What the
 labels say is read here too: which edge labels are actions (a verb's base form that the training
 answers name, :func:`action_edges`) and how a verb inflects (lemminflect), for grounding and
 translation alike.
@@ -13,7 +14,7 @@ from __future__ import annotations
 import functools
 import re
 import string
-from collections import Counter
+from collections import Counter, defaultdict
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -130,6 +131,7 @@ def label_free_answers(answers: Iterable[tuple[str, Sequence[str]]], limit: int 
     return [answer for answer, _ in counts.most_common(limit)]
 
 
+@functools.lru_cache(maxsize=65536)
 def verb_lemmas(word: str) -> tuple[str, ...]:
     """The verbs ``word`` is a form of, by lemminflect's dictionary (*took*: take; *lay*: lie, lay)."""
     return getAllLemmas(word.lower(), "VERB").get("VERB", ())
@@ -171,6 +173,58 @@ def action_edges(
             if target is None or (nodes[source] == PERSON and nodes[dest] == target):
                 out += [(k, part) for part in joined.split(EDGE_LABEL_SEPARATOR) if names_action(part, relations)]
     return out
+
+
+EDGE_DURATION_FEATURES = 3  # per edge: its action's run, whether that run is still going at the end, its pair's run
+
+
+def edge_durations(frames: Sequence[Frame], times: Sequence[float]) -> list[list[tuple[float, float, float]]]:
+    """How long each edge of a graph sequence lasts, in the sequence's ``times`` (normalized: a share
+    of the question's span), frame by frame and edge by edge as the graphs list them.
+
+    An edge's features are (the run of its longest-lasting action part, 1.0 where that run is still
+    going at the last frame and 0.0 otherwise, the run of its two nodes being joined by any edge);
+    an edge without an action part (*holding, in front of*) has 0.0 for the first two. A run lasts
+    from the first frame of consecutive frames that have it to the first frame that has not, or to
+    the last frame where it is still going. Nodes are told apart by their labels. Deduplication
+    keeps the original times, so the runs are the durations: *Were they tidying the shelf for longer
+    than they were opening the laptop?* compares two numbers the edges carry.
+    """
+    present: dict[tuple, list[int]] = defaultdict(list)  # (source, target[, action part]) -> frames, in order
+    for k, frame in enumerate(frames):
+        nodes = frame.graph.nodes
+        for source, dest, joined in frame.graph.edges:
+            pair = (nodes[source], nodes[dest])
+            keys = [pair] + [(*pair, part) for part in _action_parts(joined)]
+            for key in dict.fromkeys(keys):
+                if not present[key] or present[key][-1] != k:
+                    present[key].append(k)
+    run: dict[tuple, tuple[float, bool]] = {}  # (key, frame) -> (length, still going at the end)
+    for key, ks in present.items():
+        starts = [i for i, k in enumerate(ks) if i == 0 or ks[i - 1] != k - 1]
+        for first, stop in zip(starts, [*starts[1:], len(ks)]):
+            end = ks[stop - 1] + 1  # the first frame without it
+            going = end >= len(frames)
+            length = float(times[-1 if going else end] - times[ks[first]])
+            for k in ks[first:stop]:
+                run[key, k] = (length, going)
+    out = []
+    for k, frame in enumerate(frames):
+        nodes = frame.graph.nodes
+        features = []
+        for source, dest, joined in frame.graph.edges:
+            pair = (nodes[source], nodes[dest])
+            actions = [run[(*pair, part), k] for part in _action_parts(joined)]
+            length, going = max(actions, default=(0.0, False))
+            features.append((length, float(going), run[pair, k][0]))
+        out.append(features)
+    return out
+
+
+@functools.lru_cache(maxsize=65536)
+def _action_parts(joined: str) -> tuple[str, ...]:
+    """The parts of a joined edge label that name an action by their form alone (no relation list)."""
+    return tuple(part for part in joined.split(EDGE_LABEL_SEPARATOR) if names_action(part, ()))
 
 
 def label_contexts(

@@ -59,6 +59,7 @@ class ModelConfig:
     temporal_encoding: str
     time_scale: float
     anchor_time: bool
+    edge_durations: bool
     sequence_encoder: bool
     num_query_tokens: int
     graph_dim: int
@@ -105,6 +106,7 @@ GRAPH_PATH_KEYS = (
     "temporal_encoding",
     "time_scale",
     "anchor_time",
+    "edge_durations",
     "sequence_encoder",
     "num_query_tokens",
     "graph_dim",

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from dygenc.data.batch import Batch, GraphBatch
+from dygenc.data.graphs import EDGE_DURATION_FEATURES
 from dygenc.data.prompts import TokenBatch
 from dygenc.errors import ParamsError
 from dygenc.model.config import ModelConfig
@@ -54,6 +55,7 @@ class GraphPath(nn.Module):
         g, q = config.gnn, config.qformer
         self.encoder = GraphTransformer(
             in_dim=feature_dim,
+            edge_dim=feature_dim + (EDGE_DURATION_FEATURES if config.edge_durations else 0),
             hidden_dim=g.hidden_dim,
             out_dim=config.graph_dim,
             layers=g.layers,

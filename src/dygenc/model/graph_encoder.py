@@ -69,7 +69,8 @@ class GraphTransformer(nn.Module):
     them, and a pooling of each graph's nodes to one vector.
 
     Args:
-        in_dim: node feature width (text embedding + Laplacian PE); edge features have the same width.
+        in_dim: node feature width (text embedding + Laplacian PE).
+        edge_dim: edge feature width (``in_dim``, or more with the edge durations).
         hidden_dim: width of the hidden layers (split over ``heads``).
         out_dim: width of the graph token.
         pooling: one of :data:`POOLINGS`.
@@ -79,6 +80,7 @@ class GraphTransformer(nn.Module):
         self,
         *,
         in_dim: int,
+        edge_dim: int,
         hidden_dim: int,
         out_dim: int,
         layers: int,
@@ -93,7 +95,7 @@ class GraphTransformer(nn.Module):
             raise ParamsError(f"model.gnn.pooling={pooling!r} is not valid; choose one of: {', '.join(POOLINGS)}")
         widths = [in_dim] + [hidden_dim] * (layers - 1) + [out_dim]
         self.convs = nn.ModuleList(
-            TransformerConv(widths[i], widths[i + 1] // heads, heads=heads, edge_dim=in_dim) for i in range(layers)
+            TransformerConv(widths[i], widths[i + 1] // heads, heads=heads, edge_dim=edge_dim) for i in range(layers)
         )
         self.norms = nn.ModuleList(nn.BatchNorm1d(widths[i + 1]) for i in range(layers - 1))
         self.dropout = nn.Dropout(dropout)
@@ -119,7 +121,7 @@ class GraphTransformer(nn.Module):
             self.pool.reset_parameters()
 
     def node_states(self, x: Tensor, edge_index: Tensor, edge_attr: Tensor) -> Tensor:
-        """x: [N, in_dim], edge_index: [2, E], edge_attr: [E, in_dim] -> [N, out_dim]."""
+        """x: [N, in_dim], edge_index: [2, E], edge_attr: [E, edge_dim] -> [N, out_dim]."""
         for i, conv in enumerate(self.convs):
             x = conv(x, edge_index, edge_attr)
             if i < len(self.norms):
