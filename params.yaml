@@ -59,7 +59,7 @@ model:
   temporal_encoding: rope       # none | rope | ape | te
   time_scale: 100.0             # normalized times [0, 1] become positions [0, time_scale]
   anchor_time: true             # each frame's token also says where the event after the question's "before / after / while ..." lies (false: the paper)
-  edge_durations: true          # each edge also carries how long its action and its pair last in the question's frames (false: the paper)
+  edge_durations: false         # each edge also carries how long its action and its pair last in the question's frames, the anchor time how long the anchor lasts (false: the paper)
   sequence_encoder: true        # the Q-Former; false: every graph token goes to the LLM
   num_query_tokens: 1           # k, the Q-Former's queries: soft tokens per question
   graph_dim: 192

@@ -199,7 +199,7 @@ def test_grids_hold_the_papers_variants():
             "no frame offsets",
             "no null key",
             "no anchor time",
-            "no edge durations",
+            "edge durations",
             "no question prize",
             "mean pooling",
             "no closed answers",

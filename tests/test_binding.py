@@ -1,11 +1,13 @@
 """Sample efficiency of the graph path: on a tiny synthetic binding task (which object does the person
 hold / touch / ...?) the stage-1 module learns, in a few hundred steps and without the LLM or the text
 encoder, to point at the right answer among four objects that all appear in the graphs, and falls to
-chance when each question reads another episode's graphs.
+chance when each question reads another episode's graphs. On a duration task (which object did the
+person hold longest?) it learns with the edge durations and not without them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import random
 
 import lightning as L
@@ -39,6 +41,10 @@ TRAIN_EPISODES, HELD_OUT_EPISODES = 64, 24
 BATCH_SIZE, EPOCHS = 16, 20
 
 
+HOLD = "hold"
+LONGEST = "Which object did the person hold for the longest time?"
+
+
 def question_text(relation: str) -> str:
     return f"Which object is the person {relation}?"
 
@@ -46,11 +52,11 @@ def question_text(relation: str) -> str:
 def label_table(seed: int) -> LabelTable:
     """Random fixed label vectors in place of MiniLM; a question's vector is its relation's vector."""
     generator = torch.Generator().manual_seed(seed)
-    labels = [PERSON, *OBJECTS, *RELATIONS]
+    labels = [PERSON, *OBJECTS, *RELATIONS, HOLD]
     vectors = torch.randn(len(labels), LABEL_DIM, generator=generator)
     by_label = dict(zip(labels, vectors))
-    texts = labels + [question_text(r) for r in RELATIONS]
-    rows = list(vectors) + [by_label[r] for r in RELATIONS]
+    texts = labels + [question_text(r) for r in RELATIONS] + [LONGEST]
+    rows = list(vectors) + [by_label[r] for r in RELATIONS] + [by_label[HOLD]]
     return LabelTable("random-labels", texts, torch.stack(rows).numpy())
 
 
@@ -79,6 +85,25 @@ def binding_episode(episode_id: str, rng: random.Random) -> Episode:
         for relation, obj in pairs
     ]
     return Episode(episode_id, frames, questions)
+
+
+def duration_episode(episode_id: str, rng: random.Random) -> Episode:
+    """The person holds four objects in turn, each for its own length of time, and puts the last one
+    down. One key frame per object (equal consecutive graphs are one key frame), so how long an
+    object was held is the time to the next key frame and nothing else: the question asks which
+    object was held longest."""
+    objects = rng.sample(OBJECTS, CHOICES)
+    lengths = rng.sample(range(1, 13), CHOICES)
+    frames, t = [], 0.0
+    for i, (obj, length) in enumerate(zip(objects, lengths)):
+        frames.append(Frame(f"{i:06d}", t, Graph((PERSON, obj), ((0, 1, HOLD),))))
+        t += length
+    frames.append(Frame(f"{CHOICES:06d}", t, Graph((PERSON,), ())))
+    longest = objects[lengths.index(max(lengths))]
+    question = Question(
+        f"{episode_id}_longest", LONGEST, longest, "Interaction", rng.sample(objects, CHOICES), [f.frame_id for f in frames]
+    )
+    return Episode(episode_id, frames, [question])
 
 
 def question_samples(episodes: list[Episode]) -> list[QuestionSample]:
@@ -117,8 +142,8 @@ PARAMS = project_params(
 )
 
 
-def graph_alignment_module(feature_dim: int, question_dim: int) -> GraphAlignmentModule:
-    graph_path = GraphPath(PARAMS.model, feature_dim=feature_dim, question_dim=question_dim)
+def graph_alignment_module(feature_dim: int, question_dim: int, config=PARAMS.model) -> GraphAlignmentModule:
+    graph_path = GraphPath(config, feature_dim=feature_dim, question_dim=question_dim)
     return GraphAlignmentModule(
         graph_path, graph_dim=PARAMS.model.graph_dim, text_dim=question_dim, params=PARAMS.align
     )
@@ -187,3 +212,23 @@ def test_graph_path_falls_to_chance_on_another_episodes_graphs(trained):
     assert all(s.frames is not h.frames for s, h in zip(shuffled, trained["held_out"]))
     accuracy = multiple_choice_accuracy(trained["module"], shuffled, trained["collate"])
     assert accuracy <= 0.5
+
+
+@pytest.mark.parametrize("durations", [True, False], ids=["edge-durations", "times-alone"])
+def test_graph_path_learns_how_long_an_object_was_held_from_the_edge_durations(one_thread, durations):
+    """Which of four objects was held longest: with the edge durations the answer is the largest of
+    four numbers the edges carry; without them, a difference of two frame times that the queries
+    would first have to find, which this budget does not learn."""
+    L.seed_everything(0, verbose=False)
+    table = label_table(seed=0)
+    config = dataclasses.replace(PARAMS.model, edge_durations=durations)
+    collate = Collator(table, config, max_graphs=16)
+    rng = random.Random(0)
+    episodes = [duration_episode(f"D{i:03d}", rng) for i in range(4 * (TRAIN_EPISODES + HELD_OUT_EPISODES))]
+    module = graph_alignment_module(table.dim + LAP_PE_K, table.dim, config)
+    train(module, question_samples(episodes[: 4 * TRAIN_EPISODES]), collate)
+    accuracy = multiple_choice_accuracy(module, question_samples(episodes[4 * TRAIN_EPISODES :]), collate)
+    if durations:
+        assert accuracy >= 0.9
+    else:
+        assert accuracy <= 0.6

@@ -73,7 +73,7 @@ GRIDS: dict[str, dict[str, dict]] = {
         "no frame offsets": {"model.qformer.frame_offsets": 0},
         "no null key": {"model.qformer.null_key": False},
         "no anchor time": {"model.anchor_time": False},
-        "no edge durations": {"model.edge_durations": False},
+        "edge durations": {"model.edge_durations": True},  # off by default: on here
         "no question prize": {"model.gnn.question_prize": False},
         "mean pooling": {"model.gnn.pooling": "mean", "model.gnn.question_prize": False},
         "no closed answers": {"align.closed_answers": 0},

@@ -8,6 +8,7 @@ them; its LLM part fills the soft-token slots that the prompt layouts leave.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
@@ -24,6 +25,11 @@ from dygenc.data.shards import QuestionSample
 from dygenc.errors import DataError
 from dygenc.model.config import ModelConfig
 
+# The edge durations' unit, a share of the question's span: a tenth gives the runs values of order
+# one, which the edge features' linear maps weigh from the first step (in whole spans, a run of a
+# few hundredths would hardly move them)
+DURATION_UNIT = 0.1
+
 
 @dataclass
 class GraphBatch:
@@ -31,7 +37,8 @@ class GraphBatch:
 
     Node features are the label's text embedding followed by its Laplacian PE; edge features are the
     label's embedding zero-padded to the same width, followed, with ``model.edge_durations``, by the
-    edge's :func:`~dygenc.data.graphs.edge_durations` in its question's sequence.
+    edge's :func:`~dygenc.data.graphs.edge_durations` in its question's sequence, in
+    ``DURATION_UNIT`` of the question's span.
     """
 
     x: Tensor  # [N, F]
@@ -143,9 +150,12 @@ def graph_batch(
     offset = 0
     for b, sample in enumerate(samples):
         if durations:
-            frames_read = (sample.episode_id, *(f.frame_id for f in sample.frames))
+            frames_read = (tuple(sample.frames), tuple(sample.t_norm))
             if frames_read not in runs:
-                runs[frames_read] = edge_durations(sample.frames, sample.t_norm)
+                runs[frames_read] = [
+                    [(math.log1p(a), b, math.log1p(c)) for a, b, c in f]
+                    for f in edge_durations(sample.frames, [t / DURATION_UNIT for t in sample.t_norm])
+                ]
         for slot, (frame, pe, t) in enumerate(zip(sample.frames, sample.lap_pe, sample.t_norm)):
             times = tuple(runs[frames_read][slot]) if durations else ()
             key = (*_graph_key(sample, slot), times)

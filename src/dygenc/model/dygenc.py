@@ -66,7 +66,7 @@ class GraphPath(nn.Module):
             question_prize=g.question_prize,
         )
         self.temporal = build_temporal_encoding(config.temporal_encoding, config.graph_dim, config.time_scale)
-        self.anchor_time = AnchorTime(config.graph_dim) if config.anchor_time else None
+        self.anchor_time = AnchorTime(config.graph_dim, config.edge_durations) if config.anchor_time else None
         self.sequence_encoder = (
             QFormer(
                 dim=config.graph_dim,

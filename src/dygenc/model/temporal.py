@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
-from torch_geometric.utils import scatter
+from torch_geometric.utils import scatter, softmax
 
 from dygenc.data.batch import GraphBatch
+from dygenc.data.graphs import EDGE_DURATION_FEATURES
 from dygenc.errors import ParamsError
 
 # Anchor scores are sums of two cosines, a match a few tenths above the rest: the gain makes the
@@ -98,13 +99,21 @@ class AnchorTime(nn.Module):
     did they do after ...?* off the frames the anchor precedes, instead of comparing two times that
     the Q-Former's queries would first have to find. Questions without an anchor gain nothing.
 
+    With ``durations`` (the graphs' edges carry :func:`~dygenc.data.graphs.edge_durations`), every
+    frame's token also gains how long the anchor lasts, along a fourth direction: the run of each
+    anchor frame's best-matching edges (a softmax over the frame's edges), weighed by the frame's
+    share of the anchor. *Were they tidying the shelf for longer than they were opening the laptop?*
+    pools the shelf's frames for the head, so the laptop's run would otherwise be pooled away.
+
     ``forward(graphs, padding [B, m]) -> [B, m, d]``, zero at padding.
     """
 
-    def __init__(self, dim: int) -> None:
+    def __init__(self, dim: int, durations: bool = False) -> None:
         super().__init__()
+        self.durations = durations
         self.sharpness = nn.Parameter(torch.empty(1))
-        self.directions = nn.Parameter(torch.empty(3, dim))  # anchor after, on, before the frame
+        # anchor after, on, before the frame (and how long it lasts)
+        self.directions = nn.Parameter(torch.empty(4 if durations else 3, dim))
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -112,16 +121,20 @@ class AnchorTime(nn.Module):
         nn.init.normal_(self.directions)
 
     @staticmethod
-    def scores(graphs: GraphBatch) -> Tensor:
-        """[B, m] each question-frame's best edge: cos(edge label, anchor) + cos(target label, anchor)."""
+    def edge_scores(graphs: GraphBatch) -> Tensor:
+        """[E, B] each edge against each question's anchor: cos(edge label, anchor) + cos(target label, anchor)."""
         dim = graphs.anchor_emb.shape[-1]
         anchor = nn.functional.normalize(graphs.anchor_emb.float(), dim=-1)  # [B, D]
         edges = nn.functional.normalize(graphs.edge_attr[:, :dim].float(), dim=-1)  # [E, D]
         targets = nn.functional.normalize(graphs.x[graphs.edge_index[1], :dim].float(), dim=-1)  # [E, D]
-        per_edge = (edges + targets) @ anchor.T  # [E, B]
+        return (edges + targets) @ anchor.T
+
+    @classmethod
+    def scores(cls, graphs: GraphBatch) -> Tensor:
+        """[B, m] each question-frame's best edge (:meth:`edge_scores`)."""
         graph_of_edge = graphs.node_graph[graphs.edge_index[0]]
-        per_graph = scatter(per_edge, graph_of_edge, dim=0, dim_size=graphs.num_graphs, reduce="max")  # [G, B]
-        return per_graph.T.gather(1, graphs.sequence.clamp(min=0))
+        per_graph = scatter(cls.edge_scores(graphs), graph_of_edge, dim=0, dim_size=graphs.num_graphs, reduce="max")
+        return per_graph.T.gather(1, graphs.sequence.clamp(min=0))  # [B, m]
 
     def locate(self, graphs: GraphBatch, padding: Tensor) -> Tensor:
         """[B, m] the anchor's share of each frame (a softmax over the question's frames; it means
@@ -129,11 +142,23 @@ class AnchorTime(nn.Module):
         logits = (ANCHOR_GAIN * self.sharpness * self.scores(graphs)).masked_fill(padding, float("-inf"))
         return torch.softmax(logits, dim=-1).nan_to_num()
 
+    def anchor_run(self, graphs: GraphBatch, on: Tensor) -> Tensor:
+        """[B] how long the anchor lasts: the action run of each frame's edges, weighed by a softmax
+        over the frame's edges of their anchor scores, then by the frame's share ``on`` [B, m]."""
+        graph_of_edge = graphs.node_graph[graphs.edge_index[0]]
+        logits = ANCHOR_GAIN * self.sharpness * self.edge_scores(graphs)  # [E, B]
+        share = softmax(logits, graph_of_edge, num_nodes=graphs.num_graphs, dim=0)
+        run = graphs.edge_attr[:, -EDGE_DURATION_FEATURES].float()  # [E]
+        per_graph = scatter(share * run[:, None], graph_of_edge, dim=0, dim_size=graphs.num_graphs)  # [G, B]
+        return (on * per_graph.T.gather(1, graphs.sequence.clamp(min=0))).sum(-1)
+
     def forward(self, graphs: GraphBatch, padding: Tensor) -> Tensor:
         on = self.locate(graphs, padding)  # [B, m]
         up_to = on.cumsum(dim=-1)
-        place = torch.stack([1.0 - up_to, on, up_to - on], dim=-1)  # [B, m, 3]: after, on, before the frame
-        place = place * graphs.has_anchor[:, None, None].to(place.dtype)
+        place = [1.0 - up_to, on, up_to - on]  # after, on, before the frame
+        if self.durations:
+            place.append(self.anchor_run(graphs, on)[:, None].expand_as(on))
+        place = torch.stack(place, dim=-1) * graphs.has_anchor[:, None, None].to(on.dtype)  # [B, m, 3 or 4]
         return (place @ self.directions).masked_fill(padding.unsqueeze(-1), 0.0)
 
 
