@@ -170,7 +170,7 @@ def test_wording_table_shows_what_a_new_wording_costs(store, capsys):
 def test_grid_table_of_a_grid_without_runs_has_the_header_only(store, capsys):
     assert main(["--params", str(store["params"]), "grid", "table", "learning"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines == ["**Grid learning (14 variants)**", "", TABLE_HEADER, "|---|---|---|---|---|---|---|---|---|"]
+    assert lines == ["**Grid learning (15 variants)**", "", TABLE_HEADER, "|---|---|---|---|---|---|---|---|---|"]
 
 
 @pytest.mark.parametrize("base_name", ["paper profile", "project"])

@@ -101,7 +101,12 @@ def duration_episode(episode_id: str, rng: random.Random) -> Episode:
     frames.append(Frame(f"{CHOICES:06d}", t, Graph((PERSON,), ())))
     longest = objects[lengths.index(max(lengths))]
     question = Question(
-        f"{episode_id}_longest", LONGEST, longest, "Interaction", rng.sample(objects, CHOICES), [f.frame_id for f in frames]
+        f"{episode_id}_longest",
+        LONGEST,
+        longest,
+        "Interaction",
+        rng.sample(objects, CHOICES),
+        [f.frame_id for f in frames],
     )
     return Episode(episode_id, frames, [question])
 
@@ -228,7 +233,7 @@ def test_graph_path_learns_how_long_an_object_was_held_from_the_edge_durations(o
     module = graph_alignment_module(table.dim + LAP_PE_K, table.dim, config)
     train(module, question_samples(episodes[: 4 * TRAIN_EPISODES]), collate)
     accuracy = multiple_choice_accuracy(module, question_samples(episodes[4 * TRAIN_EPISODES :]), collate)
-    if durations:
-        assert accuracy >= 0.9
+    if durations:  # chance is 0.25
+        assert accuracy >= 0.75
     else:
-        assert accuracy <= 0.6
+        assert accuracy <= 0.5

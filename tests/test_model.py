@@ -50,7 +50,9 @@ def test_component_shapes():
     edge_index = torch.tensor([[0, 0, 1, 4, 5], [1, 2, 2, 3, 6]])
     batch = torch.tensor([0, 0, 0, 1, 1, 2, 2])
     for pooling in ("mean", "attention"):
-        gnn = GraphTransformer(in_dim=12, edge_dim=12, hidden_dim=16, out_dim=8, layers=3, heads=2, dropout=0.1, pooling=pooling)
+        gnn = GraphTransformer(
+            in_dim=12, edge_dim=12, hidden_dim=16, out_dim=8, layers=3, heads=2, dropout=0.1, pooling=pooling
+        )
         assert gnn.eval()(x, edge_index, edge_attr, batch, num_graphs=3).shape == (3, 8)
     tokens, t = torch.randn(2, 5, 8), torch.rand(2, 5)
     for kind in ("none", "rope", "ape", "te"):
@@ -157,6 +159,23 @@ def test_the_anchor_time_places_each_frame_relative_to_the_anchor_event():
         assert torch.allclose(place[frame], direction, atol=0.02)
     assert torch.equal(place[4], torch.zeros(6))
     assert torch.equal(anchor_time(anchor_batch(False), padding), torch.zeros(1, 5, 6))
+
+
+def test_with_durations_the_anchor_time_also_says_how_long_the_anchor_lasts():
+    torch.manual_seed(0)
+    anchor_time = AnchorTime(6, durations=True)
+    graphs, padding = anchor_batch(True), torch.tensor([[False] * 4 + [True]])
+    runs = torch.tensor([[0.0, 0.0, 0.2], [0.0, 0.0, 0.2], [1.5, 0.0, 0.4], [0.0, 0.0, 0.4]])  # the action's run first
+    graphs = dataclasses.replace(graphs, edge_attr=torch.cat([graphs.edge_attr, runs], dim=1))
+    assert float(anchor_time.anchor_run(graphs, anchor_time.locate(graphs, padding))) == pytest.approx(1.5, abs=0.02)
+    place = anchor_time(graphs, padding)[0]
+    after, on, before, lasting = anchor_time.directions
+    # every frame learns the anchor's length, beside where it lies
+    for frame, direction in ((0, after), (1, after), (2, on), (3, before)):
+        assert torch.allclose(place[frame], direction + 1.5 * lasting, atol=0.05)
+    assert torch.equal(place[4], torch.zeros(6))
+    graphs = dataclasses.replace(graphs, anchor_emb=torch.zeros(1, 4), has_anchor=torch.tensor([False]))
+    assert torch.equal(anchor_time(graphs, padding), torch.zeros(1, 5, 6))
 
 
 def test_a_null_key_lets_a_query_attend_to_no_frame():
@@ -354,6 +373,19 @@ def model_info(data) -> dict:
         "lap_pe_k": 4,
         **training_vocabulary(data.shards),
     }
+
+
+def test_a_model_saved_before_a_setting_existed_loads_without_it(tiny_params, data, tmp_path):
+    import json
+
+    model, _ = model_for(tiny_params, data)
+    save_model(tmp_path / "model", model, model_info(data))
+    config = tmp_path / "model" / "config.json"
+    saved = json.loads(config.read_text())
+    assert saved["model"].pop("edge_durations") is False
+    config.write_text(json.dumps(saved))
+    loaded, _, _ = load_model(tmp_path / "model", "eager")
+    assert loaded.config.edge_durations is False
 
 
 def test_a_model_of_another_format_is_refused_naming_both_versions(tiny_params, data, tmp_path):

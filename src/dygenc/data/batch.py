@@ -25,9 +25,9 @@ from dygenc.data.shards import QuestionSample
 from dygenc.errors import DataError
 from dygenc.model.config import ModelConfig
 
-# The edge durations' unit, a share of the question's span: a tenth gives the runs values of order
-# one, which the edge features' linear maps weigh from the first step (in whole spans, a run of a
-# few hundredths would hardly move them)
+# The edge durations' unit, a share of the question's span: in tenths, log-compressed, the runs take
+# values of order one, which the edge features' linear maps weigh from the first step (in whole
+# spans, a run of a few hundredths would hardly move them)
 DURATION_UNIT = 0.1
 
 
@@ -37,8 +37,7 @@ class GraphBatch:
 
     Node features are the label's text embedding followed by its Laplacian PE; edge features are the
     label's embedding zero-padded to the same width, followed, with ``model.edge_durations``, by the
-    edge's :func:`~dygenc.data.graphs.edge_durations` in its question's sequence, in
-    ``DURATION_UNIT`` of the question's span.
+    edge's :func:`duration_features` in its question's sequence.
     """
 
     x: Tensor  # [N, F]
@@ -131,6 +130,13 @@ def flip_pe_signs(samples: Sequence[QuestionSample]) -> list[QuestionSample]:
     return out
 
 
+def duration_features(sample: QuestionSample) -> list[list[tuple[float, float, float]]]:
+    """Per frame and edge of a question, the features :func:`~dygenc.data.graphs.edge_durations`
+    gives the model: its runs in ``DURATION_UNIT`` of the question's span, log1p-compressed."""
+    runs = edge_durations(sample.frames, [t / DURATION_UNIT for t in sample.t_norm])
+    return [[(math.log1p(action), going, math.log1p(joined)) for action, going, joined in frame] for frame in runs]
+
+
 def graph_batch(
     samples: Sequence[QuestionSample], table: LabelTable, anchors: bool = False, durations: bool = False
 ) -> GraphBatch:
@@ -152,10 +158,7 @@ def graph_batch(
         if durations:
             frames_read = (tuple(sample.frames), tuple(sample.t_norm))
             if frames_read not in runs:
-                runs[frames_read] = [
-                    [(math.log1p(a), b, math.log1p(c)) for a, b, c in f]
-                    for f in edge_durations(sample.frames, [t / DURATION_UNIT for t in sample.t_norm])
-                ]
+                runs[frames_read] = duration_features(sample)
         for slot, (frame, pe, t) in enumerate(zip(sample.frames, sample.lap_pe, sample.t_norm)):
             times = tuple(runs[frames_read][slot]) if durations else ()
             key = (*_graph_key(sample, slot), times)

@@ -33,6 +33,8 @@ from dygenc.params import build_section, flatten
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "weights.safetensors"
 FORMAT_VERSION = 3
+# model settings added after the format: a model saved before one existed was trained without it
+SETTINGS_ADDED = {"edge_durations": False}
 # the widths and encoder the model reads, and what the training split says of its labels
 # (:func:`~dygenc.data.shards.training_vocabulary`): what answering needs
 REQUIRED_INFO = (
@@ -81,6 +83,7 @@ def read_config(model_dir: str | os.PathLike) -> dict:
             f"{model_dir}: a model of format {version!r}; this dygenc reads format {FORMAT_VERSION}: "
             "retrain it with `dygenc train` (or `dvc repro`)"
         )
+    config["model"] = {**SETTINGS_ADDED, **config["model"]}
     return config
 
 
