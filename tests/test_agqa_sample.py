@@ -16,6 +16,7 @@ from dygenc.sample.agqa import (
     PLURAL,
     REL_FORMS,
     VideoQuestions,
+    article,
     make_video,
     split_videos,
     write_agqa_sample,
@@ -76,6 +77,13 @@ def agqa_dir(tmp_path_factory):
 
 def questions(root: Path, split: str) -> dict:
     return json.loads((root / "AGQA_balanced" / f"{split}_balanced.txt").read_text())
+
+
+def test_the_article_follows_the_printed_name():
+    assert article("extension cord", "extension cord") == "an"
+    assert article("cup/glass/bottle", "cup") == "a"
+    assert article("clothes", "clothes") == "some"
+    assert article("extension cord", "red extension cord") == "a"  # a perceived name's own first word
 
 
 def test_sizes_follow_agqa_2(agqa_dir):

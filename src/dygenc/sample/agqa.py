@@ -129,8 +129,11 @@ def short_name(obj: str) -> str:
     return obj.split("/")[0]
 
 
-def article(obj: str) -> str:
-    return "some" if short_name(obj) in PLURAL else "a"
+def article(obj: str, name: str) -> str:
+    """The article before an object's printed ``name``: "some" for a plural object, "an" before a vowel."""
+    if short_name(obj) in PLURAL:
+        return "some"
+    return "an" if name[:1].lower() in "aeiou" else "a"
 
 
 @dataclass(frozen=True)
@@ -192,7 +195,7 @@ class Classes:
 
     def action_phrase(self, action: Action) -> str:
         """Charades' phrase of an action, also the answer of action questions: "opening a door"."""
-        return f"{self.world.gerunds[action.verb]} {article(action.obj)} {self.name[action.obj]}"
+        return f"{self.world.gerunds[action.verb]} {article(action.obj, self.name[action.obj])} {self.name[action.obj]}"
 
     def named_action(self, action: Action) -> str:
         """An action as a question names it: "opening the door"."""
@@ -567,7 +570,7 @@ class VideoQuestions:
                     yield _yes_no(self.holds(relation, obj, self.all)), (relation, obj)
 
     def _r_obj_exists(self, relation, obj):
-        text = f"Did they {REL_FORMS[relation][0]} {article(obj)} {self.classes.name[obj]}?"
+        text = f"Did they {REL_FORMS[relation][0]} {article(obj, self.classes.name[obj])} {self.classes.name[obj]}?"
         program = f"Exists({self.classes.object_id[obj]}, Iterate(video, Filter(frame, {_rid(relation)})))"
         grounding = self._whole(text, {self.classes.name[obj]: self.object_ids(obj, self.all)})
         return Rendered(text, program, f"yes-no-{self.classes.object_id[obj]}", grounding)
@@ -581,7 +584,7 @@ class VideoQuestions:
 
     def _r_obj_exists_time(self, relation, obj, span, when):
         frames = self._range(span, when)
-        text = f"Did they {REL_FORMS[relation][0]} {article(obj)} {self.classes.name[obj]} {when} {self.classes.named_action(span.action)}?"
+        text = f"Did they {REL_FORMS[relation][0]} {article(obj, self.classes.name[obj])} {self.classes.name[obj]} {when} {self.classes.named_action(span.action)}?"
         program = (
             f"Exists({self.classes.object_id[obj]}, Iterate({_iterate(when, span)}, Filter(frame, {_rid(relation)})))"
         )
@@ -600,7 +603,7 @@ class VideoQuestions:
             yield _yes_no(has_a and has_b), (relation, a, b)
 
     def _r_obj_and(self, relation, a, b):
-        text = f"Did they {REL_FORMS[relation][0]} both {article(a)} {self.classes.name[a]} and {article(b)} {self.classes.name[b]}?"
+        text = f"Did they {REL_FORMS[relation][0]} both {article(a, self.classes.name[a])} {self.classes.name[a]} and {article(b, self.classes.name[b])} {self.classes.name[b]}?"
         program = (
             f"And(Exists({self.classes.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
             f"Exists({self.classes.object_id[b]}, Iterate(video, Filter(frame, {_rid(relation)}))))"
@@ -619,7 +622,7 @@ class VideoQuestions:
             yield _yes_no(has_a != has_b), (relation, a, b)
 
     def _r_obj_xor(self, relation, a, b):
-        text = f"Did they {REL_FORMS[relation][0]} {article(a)} {self.classes.name[a]} or {article(b)} {self.classes.name[b]} but not both?"
+        text = f"Did they {REL_FORMS[relation][0]} {article(a, self.classes.name[a])} {self.classes.name[a]} or {article(b, self.classes.name[b])} {self.classes.name[b]} but not both?"
         program = (
             f"Xor(Exists({self.classes.object_id[a]}, Iterate(video, Filter(frame, {_rid(relation)}))), "
             f"Exists({self.classes.object_id[b]}, Iterate(video, Filter(frame, {_rid(relation)}))))"
