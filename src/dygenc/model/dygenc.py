@@ -88,12 +88,15 @@ class GraphPath(nn.Module):
             if hasattr(module, "reset_parameters"):
                 module.reset_parameters()
 
-    def graph_tokens(self, graphs: GraphBatch, question_emb: Tensor) -> tuple[Tensor, Tensor]:
-        """-> tokens [B, m, d] (one per key frame, time-encoded, zero at padding) and padding [B, m]."""
+    def graph_tokens(
+        self, graphs: GraphBatch, question_emb: Tensor, rows: tuple | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """-> tokens [B, m, d] (one per key frame, time-encoded, zero at padding) and padding [B, m].
+        ``rows``: question pooling's rows (:meth:`_pooling_rows`), when the caller already has them."""
         padding = graphs.sequence < 0
         if self.encoder.pools_per_question:  # every question pools its own frames' nodes
             b, m = graphs.sequence.shape
-            h, question, index, prize = self._pooling_rows(graphs, question_emb)
+            h, question, index, prize = rows or self._pooling_rows(graphs, question_emb)
             tokens = self.encoder.pool(h, question, index, b * m, prize).view(b, m, -1)
         else:  # each distinct graph pooled once; each question gathers its own sequence
             h = self.encoder(graphs.x, graphs.edge_index, graphs.edge_attr, graphs.node_graph, graphs.num_graphs)
@@ -135,13 +138,17 @@ class GraphPath(nn.Module):
         if not self.points_at_nodes:
             raise ValueError("node attention needs model.gnn.pooling=question and the Q-Former")
         b, m = graphs.sequence.shape
-        h, question, index, prize = self._pooling_rows(graphs, question_emb)
+        rows = self._pooling_rows(graphs, question_emb)  # the node states once, for the weights and the tokens
+        h, question, index, prize = rows
         pooled = self.encoder.pool.weights(h, question, index, b * m, prize).squeeze(-1)
-        frames = self(graphs, question_emb, return_attention=True).attention[-1].float().mean(dim=(1, 2))  # [B, m]
+        attention = self(graphs, question_emb, return_attention=True, rows=rows).attention[-1]
+        frames = attention.float().mean(dim=(1, 2))  # [B, m]
         return pooled.float() * frames.flatten()[graphs.slot_index]
 
-    def forward(self, graphs: GraphBatch, question_emb: Tensor, return_attention: bool = False) -> GraphPathOutput:
-        tokens, padding = self.graph_tokens(graphs, question_emb)
+    def forward(
+        self, graphs: GraphBatch, question_emb: Tensor, return_attention: bool = False, rows: tuple | None = None
+    ) -> GraphPathOutput:
+        tokens, padding = self.graph_tokens(graphs, question_emb, rows)
         if self.sequence_encoder is None:
             return GraphPathOutput(tokens, padding)
         out = self.sequence_encoder(tokens, padding, question_emb, return_attention=return_attention)
