@@ -130,34 +130,37 @@ class AnchorTime(nn.Module):
         return (edges + targets) @ anchor.T
 
     @classmethod
-    def scores(cls, graphs: GraphBatch) -> Tensor:
-        """[B, m] each question-frame's best edge (:meth:`edge_scores`)."""
+    def scores(cls, graphs: GraphBatch, per_edge: Tensor | None = None) -> Tensor:
+        """[B, m] each question-frame's best edge (``per_edge``: :meth:`edge_scores`, if the caller has them)."""
+        per_edge = cls.edge_scores(graphs) if per_edge is None else per_edge
         graph_of_edge = graphs.node_graph[graphs.edge_index[0]]
-        per_graph = scatter(cls.edge_scores(graphs), graph_of_edge, dim=0, dim_size=graphs.num_graphs, reduce="max")
+        per_graph = scatter(per_edge, graph_of_edge, dim=0, dim_size=graphs.num_graphs, reduce="max")
         return per_graph.T.gather(1, graphs.sequence.clamp(min=0))  # [B, m]
 
-    def locate(self, graphs: GraphBatch, padding: Tensor) -> Tensor:
+    def locate(self, graphs: GraphBatch, padding: Tensor, per_edge: Tensor | None = None) -> Tensor:
         """[B, m] the anchor's share of each frame (a softmax over the question's frames; it means
         nothing where ``graphs.has_anchor`` is false)."""
-        logits = (ANCHOR_GAIN * self.sharpness * self.scores(graphs)).masked_fill(padding, float("-inf"))
+        logits = (ANCHOR_GAIN * self.sharpness * self.scores(graphs, per_edge)).masked_fill(padding, float("-inf"))
         return torch.softmax(logits, dim=-1).nan_to_num()
 
-    def anchor_run(self, graphs: GraphBatch, on: Tensor) -> Tensor:
+    def anchor_run(self, graphs: GraphBatch, on: Tensor, per_edge: Tensor | None = None) -> Tensor:
         """[B] how long the anchor lasts: the action run of each frame's edges, weighed by a softmax
         over the frame's edges of their anchor scores, then by the frame's share ``on`` [B, m]."""
+        per_edge = self.edge_scores(graphs) if per_edge is None else per_edge
         graph_of_edge = graphs.node_graph[graphs.edge_index[0]]
-        logits = ANCHOR_GAIN * self.sharpness * self.edge_scores(graphs)  # [E, B]
+        logits = ANCHOR_GAIN * self.sharpness * per_edge  # [E, B]
         share = softmax(logits, graph_of_edge, num_nodes=graphs.num_graphs, dim=0)
         run = graphs.edge_attr[:, -EDGE_DURATION_FEATURES].float()  # [E]
         per_graph = scatter(share * run[:, None], graph_of_edge, dim=0, dim_size=graphs.num_graphs)  # [G, B]
         return (on * per_graph.T.gather(1, graphs.sequence.clamp(min=0))).sum(-1)
 
     def forward(self, graphs: GraphBatch, padding: Tensor) -> Tensor:
-        on = self.locate(graphs, padding)  # [B, m]
+        per_edge = self.edge_scores(graphs)  # once, for where the anchor lies and how long it lasts
+        on = self.locate(graphs, padding, per_edge)  # [B, m]
         up_to = on.cumsum(dim=-1)
         place = [1.0 - up_to, on, up_to - on]  # after, on, before the frame
         if self.durations:
-            place.append(self.anchor_run(graphs, on)[:, None].expand_as(on))
+            place.append(self.anchor_run(graphs, on, per_edge)[:, None].expand_as(on))
         place = torch.stack(place, dim=-1) * graphs.has_anchor[:, None, None].to(on.dtype)  # [B, m, 3 or 4]
         return (place @ self.directions).masked_fill(padding.unsqueeze(-1), 0.0)
 
