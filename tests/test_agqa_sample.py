@@ -10,6 +10,8 @@ from dygenc.cli import main
 from dygenc.data.agqa import load_restricted_pickle
 from dygenc.data.graphs import normalize_answer
 from dygenc.data.shards import iter_episodes
+from dygenc.errors import ParamsError
+from dygenc.params import load_params
 from dygenc.sample.agqa import (
     AG_CONTACT,
     NOVEL_PHRASING,
@@ -25,6 +27,7 @@ from dygenc.sample.phrasing import held_out_forms, trained_forms
 from dygenc.sample.star import NOVEL_OBJECTS, NOVEL_VERB_FORMS, OBJECT_SYNONYMS, VERB_SYNONYMS
 from dygenc.sample.world import GERUND, HOUSEHOLD, VERB_FORMS
 
+PROJECT = Path(__file__).resolve().parents[1]
 FIELDS = [
     "question",
     "answer",
@@ -484,3 +487,26 @@ def test_no_trained_wording_uses_an_open_vocabulary_word():
     held |= {w for ws in VERB_SYNONYMS.values() for w in ws}
     pattern = re.compile(rf"\b(?:{_alternatives(held)})\b")
     assert not [form for form in trained_forms() if pattern.search(form)]
+
+
+def test_a_boost_raises_a_templates_share_of_training_questions_alone(agqa_dir, tmp_path):
+    """``train_boost`` multiplies a template's share of the train split (where the videos allow);
+    the test split, its scene graphs and the train split's videos are what they are without it."""
+    sizes = {"train": 2500, "test": 900}
+    boost = {"act_longer_choose": 3.0, "act_longer_verify": 3.0}
+    write_agqa_sample(tmp_path / "boosted", 3, sizes, train_boost=boost)
+
+    def durations(root: Path, split: str) -> int:
+        return sum("duration-comparison" in r["global"] for r in questions(root, split).values())
+
+    plain, boosted = durations(agqa_dir, "train"), durations(tmp_path / "boosted", "train")
+    assert boosted > 1.5 * plain > 0, (plain, boosted)
+    assert questions(tmp_path / "boosted", "test") == questions(agqa_dir, "test")
+    graphs = "AGQA_scene_graphs/AGQA_test_stsgs.pkl"
+    assert (tmp_path / "boosted" / graphs).read_bytes() == (agqa_dir / graphs).read_bytes()
+    videos = {r["video_id"] for r in questions(agqa_dir, "train").values()}
+    assert {r["video_id"] for r in questions(tmp_path / "boosted", "train").values()} == videos
+    with pytest.raises(ParamsError, match="sample.train_template_boost: no AGQA template 'act_longest'"):
+        load_params(PROJECT / "params.yaml", overrides={"sample.train_template_boost": {"act_longest": 2.0}})
+    with pytest.raises(ParamsError, match="sample.train_template_boost.act_exists must be above 0"):
+        load_params(PROJECT / "params.yaml", overrides={"sample.train_template_boost": {"act_exists": 0}})

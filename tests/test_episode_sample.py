@@ -96,6 +96,20 @@ def test_categories_must_be_lists_of_strings():
         assert "f.jsonl:1: episode e qa 0" in str(err.value) and message in str(err.value)
 
 
+def test_a_boost_changes_the_training_episodes_alone(sample, tmp_path):
+    out, _, records, _ = sample
+    boost = {"act_longer_choose": 3.0, "act_longer_verify": 3.0}
+    write_episode_sample(tmp_path / "boosted", 5, {"train": 120, "test": 40}, 8, {"AAAAA"}, train_boost=boost)
+    assert (tmp_path / "boosted" / "test.jsonl").read_bytes() == (out / "test.jsonl").read_bytes()
+
+    def durations(episodes: list[dict]) -> int:
+        return sum("duration-comparison" in q["categories"]["global"] for e in episodes for q in e["qa"])
+
+    boosted = [json.loads(line) for line in (tmp_path / "boosted" / "train.jsonl").open()]
+    assert [e["episode_id"] for e in boosted] == [e["episode_id"] for e in records["train"]]
+    assert durations(boosted) > durations(records["train"])
+
+
 def test_unknown_splits_are_refused_before_writing(tmp_path):
     with pytest.raises(ValueError, match="the episode sample has the splits train, test, not val"):
         write_episode_sample(tmp_path / "out", 0, {"val": 4}, 8)

@@ -58,7 +58,7 @@ def main(args: argparse.Namespace, params: Params) -> None:
     if args.format == "agqa":
         from dygenc.sample.agqa import write_agqa_sample
 
-        written = write_agqa_sample(args.dir, cfg.seed, sizes)
+        written = write_agqa_sample(args.dir, cfg.seed, sizes, train_boost=cfg.train_template_boost)
     else:
         from dygenc.sample import rooms
         from dygenc.sample.agqa import write_agqa_sample
@@ -77,6 +77,7 @@ def main(args: argparse.Namespace, params: Params) -> None:
                 taken,
                 reworded=True,
                 novel_phrasing=True,
+                train_boost=cfg.train_template_boost,
             )
             report(mixed, args.dir / "agqa")
         episodes = {"train": cfg.episode_train_questions, "test": cfg.episode_test_questions}
@@ -88,6 +89,8 @@ def main(args: argparse.Namespace, params: Params) -> None:
             out = args.dir / "episodes"
             shares = cfg.episode_short_share, cfg.episode_perceived_share
             per_video = cfg.agqa_questions_per_video
-            written_episodes = write_episode_sample(out, cfg.seed, episodes, per_video, taken, *shares, worlds)
+            written_episodes = write_episode_sample(
+                out, cfg.seed, episodes, per_video, taken, *shares, worlds, cfg.train_template_boost
+            )
             report(written_episodes, out)
     report(written, args.dir)

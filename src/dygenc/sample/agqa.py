@@ -52,7 +52,7 @@ import random
 import sys
 import threading
 from collections import defaultdict
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -1014,13 +1014,17 @@ def _span(text: str, fragment: str, ids: list[str]) -> dict[str, list[str]]:
     return {f"{start}-{start + len(fragment)}": ids}
 
 
-def allocate(quota: int, capacity: dict[str, int], rng: random.Random) -> dict[str, int]:
-    """Questions per template: shares by weight, each capped by what the video offers, the rest
-    going to the templates that still have candidates. Each template's turn starts at a random
-    offset, so that a video with a small quota still draws any template, in proportion to its
-    weight over many videos."""
+def allocate(
+    quota: int, capacity: dict[str, int], rng: random.Random, boost: Mapping[str, float] | None = None
+) -> dict[str, int]:
+    """Questions per template: shares by weight (times its ``boost`` factor), each capped by what
+    the video offers, the rest going to the templates that still have candidates. Each template's
+    turn starts at a random offset, so that a video with a small quota still draws any template, in
+    proportion to its weight over many videos."""
+    boost = boost or {}
+    weight = {name: _TEMPLATE[name].weight * boost.get(name, 1.0) for name in capacity}
     counts = dict.fromkeys(capacity, 0)
-    heap = [(rng.random() / _TEMPLATE[name].weight, i, name) for i, name in enumerate(capacity) if capacity[name] > 0]
+    heap = [(rng.random() / weight[name], i, name) for i, name in enumerate(capacity) if capacity[name] > 0]
     heapq.heapify(heap)
     for _ in range(quota):
         if not heap:
@@ -1028,7 +1032,7 @@ def allocate(quota: int, capacity: dict[str, int], rng: random.Random) -> dict[s
         priority, i, name = heapq.heappop(heap)
         counts[name] += 1
         if counts[name] < capacity[name]:
-            heapq.heappush(heap, (priority + 1 / _TEMPLATE[name].weight, i, name))
+            heapq.heappush(heap, (priority + 1 / weight[name], i, name))
     return counts
 
 
@@ -1069,15 +1073,18 @@ def capacity_of(candidates: list[tuple[str, tuple]], binary: bool) -> int:
     return 2 * min(first, len(candidates) - first)
 
 
-def video_questions(video: Video, split: str, quota: int, rng: random.Random) -> list[dict] | None:
-    """``quota`` question records about ``video`` (without ids), or ``None`` when it offers fewer."""
+def video_questions(
+    video: Video, split: str, quota: int, rng: random.Random, boost: Mapping[str, float] | None = None
+) -> list[dict] | None:
+    """``quota`` question records about ``video`` (without ids), or ``None`` when it offers fewer;
+    ``boost``: factors on templates' shares (:func:`allocate`)."""
     maker = VideoQuestions(video, split)
     pools = {t.name: maker.candidates(t.name) for t in TEMPLATES}
     capacity = {t.name: capacity_of(pools[t.name], t.binary) for t in TEMPLATES}
     if sum(capacity.values()) < quota:
         return None
     records = []
-    for name, count in allocate(quota, capacity, rng).items():
+    for name, count in allocate(quota, capacity, rng, boost).items():
         template = _TEMPLATE[name]
         for answer, args in pick(pools[name], count, template.binary, rng):
             rendered = maker.render(name, args)
@@ -1195,11 +1202,12 @@ def questioned_videos(
     stream: str = "",
     short_share: float = 0.0,
     worlds: Sequence[Classes] = (HOUSEHOLD_CLASSES,),
+    boost: Mapping[str, float] | None = None,
 ) -> Iterator[tuple[Video, list[dict], random.Random]]:
     """(video, question records, the video's random stream, for what is drawn after) per video of
     one split, in order: AGQA 2.0's questions per video, or ``questions_per_video``; a
     ``short_share`` of the videos short (:func:`make_video`); the videos' worlds ``worlds`` in
-    turn.
+    turn; ``boost``: factors on templates' shares (:func:`allocate`).
 
     Each video has its own random stream (seeded by ``seed``, ``stream``, the split and its index),
     so a video's content does not depend on the ones before it.
@@ -1212,7 +1220,7 @@ def questioned_videos(
         short = rng.random() < short_share
         while True:  # a scene too plain for its quota is drawn again
             video = make_video(video_id, rng, short, worlds[index % len(worlds)])
-            records = video_questions(video, split, quota, rng)
+            records = video_questions(video, split, quota, rng, boost)
             if records is not None:
                 break
         yield video, records, rng
@@ -1231,13 +1239,15 @@ def write_split(
     questions_per_video: int | None = None,
     reworded: bool = False,
     novel_phrasing: bool = False,
+    boost: Mapping[str, float] | None = None,
 ) -> int:
     """Writes one split's question file and scene-graph pickle under ``out``; returns the questions.
     ``reworded``: each question in trained wordings drawn at random (:mod:`dygenc.sample.phrasing`)
     instead of its template's own; ``novel_phrasing``: also the split ``novel_phrasing``, the same
     questions about the same videos in held-out wordings (ids ``novel_phrasing`` + the question's
     number). Both draw from their own random streams, so the records are the same either way, but
-    for the question text (``sg_grounding``'s character spans refer to the template's text)."""
+    for the question text (``sg_grounding``'s character spans refer to the template's text).
+    ``boost``: factors on templates' shares (:func:`allocate`)."""
     (out / "AGQA_balanced").mkdir(exist_ok=True)
     (out / "AGQA_scene_graphs").mkdir(exist_ok=True)
     names = [split, NOVEL_PHRASING] if novel_phrasing else [split]
@@ -1270,7 +1280,7 @@ def write_split(
                 written += 1
             chunk.clear()
 
-        videos = questioned_videos(split, questions, seed, video_ids, taken, questions_per_video)
+        videos = questioned_videos(split, questions, seed, video_ids, taken, questions_per_video, boost=boost)
         for index, (video, records, rng) in enumerate(videos):
             graph = scene_graph(video, split, rng)
             for name in names:
@@ -1293,13 +1303,16 @@ def write_agqa_sample(
     taken: set[str] | None = None,
     reworded: bool = False,
     novel_phrasing: bool = False,
+    train_boost: Mapping[str, float] | None = None,
 ) -> dict[str, int]:
     """Writes an AGQA 2.0-format dataset into ``out`` (replaced atomically): ``split_sizes`` maps
     ``train`` / ``test`` to their number of questions, asked at AGQA 2.0's questions per video or
     ``questions_per_video``. ``taken``: video ids already used (by another dataset of the same
     sample), never drawn again. ``reworded``: questions in trained wordings, not only their
     templates' own; ``novel_phrasing``: the test split again in held-out wordings
-    (:func:`write_split`). Returns the questions written per split."""
+    (:func:`write_split`); ``train_boost``: factors on templates' shares in the train split alone
+    (:func:`allocate`), so that a test split keeps AGQA's mix. Returns the questions written per
+    split."""
     for split in split_sizes:
         split_videos(split, 0)  # an unknown split fails before anything is written
     video_ids = random.Random(f"{seed}/video-ids")
@@ -1308,7 +1321,16 @@ def write_agqa_sample(
         (tmp / "ENG.txt").write_text(json.dumps(HOUSEHOLD_CLASSES.english(), indent=0), encoding="utf-8")
         return {
             split: write_split(
-                tmp, split, n, seed, video_ids, taken, questions_per_video, reworded, novel_phrasing and split == "test"
+                tmp,
+                split,
+                n,
+                seed,
+                video_ids,
+                taken,
+                questions_per_video,
+                reworded,
+                novel_phrasing and split == "test",
+                train_boost if split == "train" else None,
             )
             for split, n in split_sizes.items()
         }

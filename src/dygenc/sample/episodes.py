@@ -32,7 +32,7 @@ from __future__ import annotations
 import json
 import random
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -162,14 +162,18 @@ def episodes(
     short_share: float,
     perceived_share: float,
     worlds: Sequence[Classes],
+    boost: Mapping[str, float] | None = None,
 ):
     """The split's episode records, one per video of ``per_video`` questions (the last ones fewer),
     a ``short_share`` of them short (:func:`dygenc.sample.agqa.make_video`), a ``perceived_share``
     worded as perception words them (:func:`perceived_wording`, drawn from a stream of its own),
-    the videos drawn from ``worlds`` in turn."""
+    the videos drawn from ``worlds`` in turn; ``boost``: factors on AGQA templates' shares
+    (:func:`dygenc.sample.agqa.allocate`)."""
     video_ids = random.Random(f"{seed}/episodes/{split}/video-ids")
     written = 0
-    videos = questioned_videos(split, questions, seed, video_ids, taken, per_video, "episodes/", short_share, worlds)
+    videos = questioned_videos(
+        split, questions, seed, video_ids, taken, per_video, "episodes/", short_share, worlds, boost
+    )
     for index, (video, records, rng) in enumerate(videos):
         support = {item: (rng.choice(SUPPORT), station[0]) for station in video.stations for item in station[1:]}
         perception = random.Random(f"{seed}/episodes/{split}/perceived/{index}")
@@ -192,13 +196,15 @@ def write_episode_sample(
     short_share: float = 0.0,
     perceived_share: float = 0.0,
     worlds: dict[str, Sequence[World]] | None = None,
+    train_boost: Mapping[str, float] | None = None,
 ) -> dict[str, int]:
     """Writes ``{split}.jsonl`` into ``out`` (replaced atomically) for ``split_sizes`` (``train`` /
     ``test``, or a split of ``worlds`` -> questions); ``taken``: video ids other datasets of the
     sample use, never drawn; a ``short_share`` of the episodes short, a ``perceived_share`` in
     perception's wording; ``worlds``: further splits, each drawn from worlds of its own in turn
-    (the new rooms of ``test_novel_rooms``), not the household. Returns the questions written per
-    split."""
+    (the new rooms of ``test_novel_rooms``), not the household; ``train_boost``: factors on AGQA
+    templates' shares in the train split alone (:func:`dygenc.sample.agqa.allocate`). Returns the
+    questions written per split."""
     worlds = {} if worlds is None else worlds
     unknown = set(split_sizes) - set(SPLITS) - set(worlds)
     if unknown:
@@ -213,7 +219,8 @@ def write_episode_sample(
             with open(tmp / f"{split}.jsonl", "w", encoding="utf-8") as handle:
                 written[split] = 0
                 split_worlds = classes.get(split, (HOUSEHOLD_CLASSES,))
-                for episode in episodes(split, n, per_video, seed, taken, *shares, split_worlds):
+                boost = train_boost if split == "train" else None
+                for episode in episodes(split, n, per_video, seed, taken, *shares, split_worlds, boost):
                     handle.write(json.dumps(episode) + "\n")
                     written[split] += len(episode["qa"])
     return written
