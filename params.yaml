@@ -105,7 +105,7 @@ align:                          # stage 1: the graph path alone, against the ans
   rename_actions: 0.0           # the share whose actions are renamed to random verbs among those words, in every inflection (0: none, the paper)
 
 train:                          # stage 2: the whole model
-  epochs: 3                     # each limit_train_batches of the training split, validated after it
+  epochs: 4                     # each limit_train_batches of the training split, validated after it
   batch_size: 32
   micro_batch_size: 32          # batch_size by gradient accumulation when smaller
   lr: 0.001                     # LoRA and the graph special tokens
