@@ -489,7 +489,7 @@ def test_no_trained_wording_uses_an_open_vocabulary_word():
     assert not [form for form in trained_forms() if pattern.search(form)]
 
 
-def test_a_boost_raises_a_templates_share_of_training_questions_alone(agqa_dir, tmp_path):
+def test_a_boost_raises_a_templates_share_of_training_questions_alone(agqa_dir, tmp_path, capsys):
     """``train_boost`` multiplies a template's share of the train split (where the videos allow);
     the test split, its scene graphs and the train split's videos are what they are without it."""
     sizes = {"train": 2500, "test": 900}
@@ -506,7 +506,9 @@ def test_a_boost_raises_a_templates_share_of_training_questions_alone(agqa_dir, 
     assert (tmp_path / "boosted" / graphs).read_bytes() == (agqa_dir / graphs).read_bytes()
     videos = {r["video_id"] for r in questions(agqa_dir, "train").values()}
     assert {r["video_id"] for r in questions(tmp_path / "boosted", "train").values()} == videos
-    with pytest.raises(ParamsError, match="sample.train_template_boost: no AGQA template 'act_longest'"):
-        load_params(PROJECT / "params.yaml", overrides={"sample.train_template_boost": {"act_longest": 2.0}})
+    argv = ["sample", str(tmp_path / "refused"), "-S", "sample.train_template_boost={act_longest: 2}"]
+    assert main(argv) == 2
+    assert "sample.train_template_boost: no AGQA template 'act_longest'" in capsys.readouterr().err
+    assert not (tmp_path / "refused").exists()
     with pytest.raises(ParamsError, match="sample.train_template_boost.act_exists must be above 0"):
         load_params(PROJECT / "params.yaml", overrides={"sample.train_template_boost": {"act_exists": 0}})

@@ -288,14 +288,7 @@ class Params:
         for key in ("episode_short_share", "episode_perceived_share"):
             if not 0.0 <= getattr(self.sample, key) <= 1.0:
                 raise ParamsError(f"sample.{key} must be within [0, 1], got {getattr(self.sample, key)}")
-        from dygenc.sample.agqa import TEMPLATES
-
-        templates = [t.name for t in TEMPLATES]
-        for name, factor in self.sample.train_template_boost.items():
-            if name not in templates:
-                raise ParamsError(
-                    f"sample.train_template_boost: no AGQA template {name!r}; the templates: {', '.join(templates)}"
-                )
+        for name, factor in self.sample.train_template_boost.items():  # the names: `dygenc sample`
             if factor <= 0:
                 raise ParamsError(f"sample.train_template_boost.{name} must be above 0, got {factor}")
         if m.num_query_tokens < 1:
