@@ -10,8 +10,6 @@ from dygenc.cli import main
 from dygenc.data.agqa import load_restricted_pickle
 from dygenc.data.graphs import normalize_answer
 from dygenc.data.shards import iter_episodes
-from dygenc.errors import ParamsError
-from dygenc.params import load_params
 from dygenc.sample.agqa import (
     AG_CONTACT,
     NOVEL_PHRASING,
@@ -510,5 +508,5 @@ def test_a_boost_raises_a_templates_share_of_training_questions_alone(agqa_dir, 
     assert main(argv) == 2
     assert "sample.train_template_boost: no AGQA template 'act_longest'" in capsys.readouterr().err
     assert not (tmp_path / "refused").exists()
-    with pytest.raises(ParamsError, match="sample.train_template_boost.act_exists must be above 0"):
-        load_params(PROJECT / "params.yaml", overrides={"sample.train_template_boost": {"act_exists": 0}})
+    assert main(["sample", str(tmp_path / "refused"), "-S", "sample.train_template_boost={act_exists: 0}"]) == 2
+    assert "sample.train_template_boost.act_exists must be above 0" in capsys.readouterr().err

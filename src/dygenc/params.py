@@ -288,9 +288,6 @@ class Params:
         for key in ("episode_short_share", "episode_perceived_share"):
             if not 0.0 <= getattr(self.sample, key) <= 1.0:
                 raise ParamsError(f"sample.{key} must be within [0, 1], got {getattr(self.sample, key)}")
-        for name, factor in self.sample.train_template_boost.items():  # the names: `dygenc sample`
-            if factor <= 0:
-                raise ParamsError(f"sample.train_template_boost.{name} must be above 0, got {factor}")
         if m.num_query_tokens < 1:
             raise ParamsError(f"model.num_query_tokens must be at least 1, got {m.num_query_tokens}")
         if m.gnn.question_prize and m.gnn.pooling != "question":

@@ -45,15 +45,10 @@ def report(written: dict[str, int], where: Path) -> None:
 
 def main(args: argparse.Namespace, params: Params) -> None:
     from dygenc.errors import ParamsError
-    from dygenc.sample.agqa import TEMPLATES
+    from dygenc.sample.agqa import check_boost
 
     cfg = params.sample
-    templates = [t.name for t in TEMPLATES]
-    unknown = sorted(set(cfg.train_template_boost) - set(templates))
-    if unknown:
-        raise ParamsError(
-            f"sample.train_template_boost: no AGQA template {unknown[0]!r}; the templates: {', '.join(templates)}"
-        )
+    check_boost(cfg.train_template_boost)
     sizes = split_sizes(cfg, args.format)
     for split, value in (("train", args.train_questions), ("val", args.val_questions), ("test", args.test_questions)):
         if value is not None:

@@ -1014,6 +1014,21 @@ def _span(text: str, fragment: str, ids: list[str]) -> dict[str, list[str]]:
     return {f"{start}-{start + len(fragment)}": ids}
 
 
+def check_boost(boost: Mapping[str, float]) -> None:
+    """Refuses a boost (``sample.train_template_boost``) naming no template or with a factor not
+    above 0."""
+    from dygenc.errors import ParamsError
+
+    templates = [t.name for t in TEMPLATES]
+    for name, factor in boost.items():
+        if name not in templates:
+            raise ParamsError(
+                f"sample.train_template_boost: no AGQA template {name!r}; the templates: {', '.join(templates)}"
+            )
+        if factor <= 0:
+            raise ParamsError(f"sample.train_template_boost.{name} must be above 0, got {factor}")
+
+
 def allocate(
     quota: int, capacity: dict[str, int], rng: random.Random, boost: Mapping[str, float] | None = None
 ) -> dict[str, int]:
