@@ -488,11 +488,11 @@ def test_no_trained_wording_uses_an_open_vocabulary_word():
 
 
 def test_a_boost_raises_a_templates_share_of_training_questions_alone(agqa_dir, tmp_path, capsys):
-    """``train_boost`` multiplies a template's share of the train split (where the videos allow);
+    """A boost multiplies a template's share of the train split (where the videos allow);
     the test split, its scene graphs and the train split's videos are what they are without it."""
     sizes = {"train": 2500, "test": 900}
     boost = {"act_longer_choose": 3.0, "act_longer_verify": 3.0}
-    write_agqa_sample(tmp_path / "boosted", 3, sizes, train_boost=boost)
+    write_agqa_sample(tmp_path / "boosted", 3, sizes, boosts={"train": boost})
 
     def durations(root: Path, split: str) -> int:
         return sum("duration-comparison" in r["global"] for r in questions(root, split).values())

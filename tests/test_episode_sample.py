@@ -99,7 +99,7 @@ def test_categories_must_be_lists_of_strings():
 def test_a_boost_changes_the_training_episodes_alone(sample, tmp_path):
     out, _, records, _ = sample
     boost = {"act_longer_choose": 3.0, "act_longer_verify": 3.0}
-    write_episode_sample(tmp_path / "boosted", 5, {"train": 120, "test": 40}, 8, {"AAAAA"}, train_boost=boost)
+    write_episode_sample(tmp_path / "boosted", 5, {"train": 120, "test": 40}, 8, {"AAAAA"}, boosts={"train": boost})
     assert (tmp_path / "boosted" / "test.jsonl").read_bytes() == (out / "test.jsonl").read_bytes()
 
     def durations(episodes: list[dict]) -> int:

@@ -49,6 +49,7 @@ def main(args: argparse.Namespace, params: Params) -> None:
 
     cfg = params.sample
     check_boost(cfg.train_template_boost)
+    boosts = {"train": cfg.train_template_boost}  # the test splits keep their templates' mix
     sizes = split_sizes(cfg, args.format)
     for split, value in (("train", args.train_questions), ("val", args.val_questions), ("test", args.test_questions)):
         if value is not None:
@@ -60,7 +61,7 @@ def main(args: argparse.Namespace, params: Params) -> None:
     if args.format == "agqa":
         from dygenc.sample.agqa import write_agqa_sample
 
-        written = write_agqa_sample(args.dir, cfg.seed, sizes, train_boost=cfg.train_template_boost)
+        written = write_agqa_sample(args.dir, cfg.seed, sizes, boosts=boosts)
     else:
         from dygenc.sample import rooms
         from dygenc.sample.agqa import write_agqa_sample
@@ -79,7 +80,7 @@ def main(args: argparse.Namespace, params: Params) -> None:
                 taken,
                 reworded=True,
                 novel_phrasing=True,
-                train_boost=cfg.train_template_boost,
+                boosts=boosts,
             )
             report(mixed, args.dir / "agqa")
         episodes = {"train": cfg.episode_train_questions, "test": cfg.episode_test_questions}
@@ -91,8 +92,6 @@ def main(args: argparse.Namespace, params: Params) -> None:
             out = args.dir / "episodes"
             shares = cfg.episode_short_share, cfg.episode_perceived_share
             per_video = cfg.agqa_questions_per_video
-            written_episodes = write_episode_sample(
-                out, cfg.seed, episodes, per_video, taken, *shares, worlds, cfg.train_template_boost
-            )
+            written_episodes = write_episode_sample(out, cfg.seed, episodes, per_video, taken, *shares, worlds, boosts)
             report(written_episodes, out)
     report(written, args.dir)

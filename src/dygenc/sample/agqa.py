@@ -1318,16 +1318,17 @@ def write_agqa_sample(
     taken: set[str] | None = None,
     reworded: bool = False,
     novel_phrasing: bool = False,
-    train_boost: Mapping[str, float] | None = None,
+    boosts: Mapping[str, Mapping[str, float]] | None = None,
 ) -> dict[str, int]:
     """Writes an AGQA 2.0-format dataset into ``out`` (replaced atomically): ``split_sizes`` maps
     ``train`` / ``test`` to their number of questions, asked at AGQA 2.0's questions per video or
     ``questions_per_video``. ``taken``: video ids already used (by another dataset of the same
     sample), never drawn again. ``reworded``: questions in trained wordings, not only their
     templates' own; ``novel_phrasing``: the test split again in held-out wordings
-    (:func:`write_split`); ``train_boost``: factors on templates' shares in the train split alone
-    (:func:`allocate`), so that a test split keeps AGQA's mix. Returns the questions written per
-    split."""
+    (:func:`write_split`); ``boosts``: per split, factors on templates' shares (:func:`allocate`;
+    ``dygenc sample`` boosts the train split alone, so that a test split keeps AGQA's mix). Returns
+    the questions written per split."""
+    boosts = {} if boosts is None else boosts
     for split in split_sizes:
         split_videos(split, 0)  # an unknown split fails before anything is written
     video_ids = random.Random(f"{seed}/video-ids")
@@ -1345,7 +1346,7 @@ def write_agqa_sample(
                 questions_per_video,
                 reworded,
                 novel_phrasing and split == "test",
-                train_boost if split == "train" else None,
+                boosts.get(split),
             )
             for split, n in split_sizes.items()
         }

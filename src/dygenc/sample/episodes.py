@@ -196,16 +196,17 @@ def write_episode_sample(
     short_share: float = 0.0,
     perceived_share: float = 0.0,
     worlds: dict[str, Sequence[World]] | None = None,
-    train_boost: Mapping[str, float] | None = None,
+    boosts: Mapping[str, Mapping[str, float]] | None = None,
 ) -> dict[str, int]:
     """Writes ``{split}.jsonl`` into ``out`` (replaced atomically) for ``split_sizes`` (``train`` /
     ``test``, or a split of ``worlds`` -> questions); ``taken``: video ids other datasets of the
     sample use, never drawn; a ``short_share`` of the episodes short, a ``perceived_share`` in
     perception's wording; ``worlds``: further splits, each drawn from worlds of its own in turn
-    (the new rooms of ``test_novel_rooms``), not the household; ``train_boost``: factors on AGQA
-    templates' shares in the train split alone (:func:`dygenc.sample.agqa.allocate`). Returns the
-    questions written per split."""
+    (the new rooms of ``test_novel_rooms``), not the household; ``boosts``: per split, factors on
+    AGQA templates' shares (:func:`dygenc.sample.agqa.allocate`). Returns the questions written per
+    split."""
     worlds = {} if worlds is None else worlds
+    boosts = {} if boosts is None else boosts
     unknown = set(split_sizes) - set(SPLITS) - set(worlds)
     if unknown:
         known = ", ".join([*SPLITS, *worlds])
@@ -219,8 +220,7 @@ def write_episode_sample(
             with open(tmp / f"{split}.jsonl", "w", encoding="utf-8") as handle:
                 written[split] = 0
                 split_worlds = classes.get(split, (HOUSEHOLD_CLASSES,))
-                boost = train_boost if split == "train" else None
-                for episode in episodes(split, n, per_video, seed, taken, *shares, split_worlds, boost):
+                for episode in episodes(split, n, per_video, seed, taken, *shares, split_worlds, boosts.get(split)):
                     handle.write(json.dumps(episode) + "\n")
                     written[split] += len(episode["qa"])
     return written
