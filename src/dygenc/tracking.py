@@ -15,24 +15,27 @@ from dygenc.params import MLflowParams
 # MLflow 3 opens an experiment on its GenAI overview unless it is marked as model training.
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 MODEL_TRAINING = "custom_model_development"
+SQLITE = "sqlite:///"  # a local store: sqlite:///relative.db, sqlite:////absolute.db
 
 
 def tracking_uri(cfg: MLflowParams) -> str:
     """The configured URI, with a relative SQLite path made absolute (so every stage, and `mlflow ui`
     started from the project root, see the same store)."""
-    uri = cfg.tracking_uri
-    prefix = "sqlite:///"
-    if uri.startswith(prefix) and not uri[len(prefix) :].startswith("/"):
-        return prefix + str(Path(uri[len(prefix) :]).resolve())
-    return uri
+    store = _sqlite_store(cfg.tracking_uri)
+    return cfg.tracking_uri if store is None or store.is_absolute() else SQLITE + str(store.resolve())
 
 
 def artifact_location(cfg: MLflowParams) -> str | None:
     """Artifacts of new experiments in ``mlartifacts`` beside a local SQLite store, wherever the
     process runs (a DVC experiment runs in a temporary copy of the project that it then deletes);
     ``None`` for a tracking server, which has its own."""
-    uri, prefix = tracking_uri(cfg), "sqlite:///"
-    return (Path(uri[len(prefix) :]).parent / "mlartifacts").as_uri() if uri.startswith(prefix) else None
+    store = _sqlite_store(tracking_uri(cfg))
+    return None if store is None else (store.parent / "mlartifacts").as_uri()
+
+
+def _sqlite_store(uri: str) -> Path | None:
+    """The database file of a local SQLite tracking URI, ``None`` for any other."""
+    return Path(uri[len(SQLITE) :]) if uri.startswith(SQLITE) else None
 
 
 def ensure_experiment(cfg: MLflowParams) -> str:
