@@ -58,6 +58,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import IO, Any
 
+from dygenc.errors import ParamsError
 from dygenc.io import atomic_dir
 from dygenc.sample.phrasing import reword
 from dygenc.sample.world import (
@@ -1017,13 +1018,10 @@ def _span(text: str, fragment: str, ids: list[str]) -> dict[str, list[str]]:
 def check_boost(boost: Mapping[str, float]) -> None:
     """Refuses a boost (``sample.train_template_boost``) naming no template or with a factor not
     above 0."""
-    from dygenc.errors import ParamsError
-
-    templates = [t.name for t in TEMPLATES]
     for name, factor in boost.items():
-        if name not in templates:
+        if name not in _TEMPLATE:
             raise ParamsError(
-                f"sample.train_template_boost: no AGQA template {name!r}; the templates: {', '.join(templates)}"
+                f"sample.train_template_boost: no AGQA template {name!r}; the templates: {', '.join(_TEMPLATE)}"
             )
         if factor <= 0:
             raise ParamsError(f"sample.train_template_boost.{name} must be above 0, got {factor}")
