@@ -7,6 +7,8 @@ The settings run on batches of 32 questions of the embedded sample (SmolLM2-135M
   each distinct graph encoded once for all questions of its episode, k soft tokens, bf16 autocast with
   the frozen LLM stored in bf16, eager attention on the CPU, logits only at answer positions;
 - ``dygenc_per_question``: the same step on questions shuffled across episodes (few share a graph);
+- ``dygenc_whole_rows``: the same step with every row run whole through the LLM, instead of the
+  rows' common prefix (the chat template and the text before the graph) once for all of them;
 - ``align`` / ``align_per_question``: the stage-1 step (the graph path alone, InfoNCE) on the same two
   kinds of batches;
 - ``full_text``: the stage-2 step for the full-text fine-tuning baseline (graphs textualized in the
@@ -36,7 +38,7 @@ import tempfile
 import time
 from pathlib import Path
 
-SETTINGS = ("dygenc", "dygenc_per_question", "align", "align_per_question", "full_text", "naive")
+SETTINGS = ("dygenc", "dygenc_per_question", "dygenc_whole_rows", "align", "align_per_question", "full_text", "naive")
 BATCH = 32
 
 
@@ -117,7 +119,8 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
         return F.cross_entropy(model.scores(batch), batch.answer_index, ignore_index=-1)
 
     def project_loss(batch):
-        return F.cross_entropy(model(batch, batch.answer_tokens).float(), batch.answer_tokens.targets)
+        logits = model(batch, batch.answer_tokens, share_prefix=setting != "dygenc_whole_rows")
+        return F.cross_entropy(logits.float(), batch.answer_tokens.targets)
 
     def naive_loss(batch):
         """The textbook step: the LLM's own loss over full-vocabulary logits at every position."""
@@ -211,6 +214,7 @@ def main() -> None:
         "speedup_over_naive": ("dygenc", "naive"),
         "dygenc_over_full_text": ("dygenc", "full_text"),
         "episode_batches_stage2": ("dygenc", "dygenc_per_question"),
+        "shared_prefix": ("dygenc", "dygenc_whole_rows"),
         "episode_batches_stage1": ("align", "align_per_question"),
     }
     for name, (one, other) in ratios.items():

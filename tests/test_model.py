@@ -324,6 +324,30 @@ def test_only_graph_modules_lora_and_graph_tokens_receive_gradients(tiny_params,
     assert base and all(not p.requires_grad and p.grad is None for p in base)
 
 
+def test_the_rows_shared_prefix_run_once_gives_the_logits_and_gradients_of_whole_rows(tiny_params, data):
+    model, prompts = model_for(tiny_params, data)
+    batch = small_batch(data, model, prompts)
+    assert batch.answer_tokens.shared_prefix > 0
+    model.eval()  # no dropout: the same function on both paths
+    torch.manual_seed(0)
+    for name, p in model.llm.named_parameters():  # a LoRA that changes the keys and values of the prefix too
+        if "lora_B" in name:
+            p.data.normal_(0, 0.02)
+    outputs = []
+    for share in (False, True):
+        model.zero_grad()
+        logits = model(batch, batch.answer_tokens, share_prefix=share)
+        torch.nn.functional.cross_entropy(logits, batch.answer_tokens.targets).backward()
+        outputs.append(
+            (logits.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+        )
+    (whole, whole_grads), (shared, shared_grads) = outputs
+    torch.testing.assert_close(shared, whole, atol=1e-5, rtol=1e-4)
+    assert whole_grads.keys() == shared_grads.keys() and any("lora_" in n for n in whole_grads)
+    for name, grad in whole_grads.items():
+        torch.testing.assert_close(shared_grads[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+
+
 def test_warmup_then_half_cosine_schedule():
     assert lr_multiplier(0, 10, 110) == pytest.approx(0.1)
     assert lr_multiplier(9, 10, 110) == pytest.approx(1.0)

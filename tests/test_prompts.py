@@ -71,13 +71,18 @@ def test_the_layouts_lay_out_each_use_of_the_same_prompts(prompts):
 
     inputs = [
         PromptInput("Which object was opened?", "box", ["box", "door"], ["box", "door", "table"], soft_tokens=1),
-        PromptInput("What did they take?", "cup", [], ["cup"], soft_tokens=1),
+        PromptInput("What did they take from the shelf?", "cup", [], ["cup"], soft_tokens=1),
     ]
     laid_out = PromptLayouts(prompts, PromptLayouts.KINDS, draft_phrases=["took"])(inputs)
     answer, prompt = laid_out["answer_tokens"], laid_out["prompt_tokens"]
     assert answer.targets.tolist() == prompts.answer_ids("box") + prompts.answer_ids("cup")
     assert prompt.targets.numel() == 0 and bool(prompt.attention_mask[:, -1].all())  # left-padded: ends aligned
     assert answer.soft_dst.numel() == prompt.soft_dst.numel() == 2  # one soft token a question, in each layout
+    # everything before the soft slot is the same in both rows, left padding after it
+    shared = len(prompts.before_user) + len(prompts.graph_prefix) + 1
+    assert answer.shared_prefix == prompt.shared_prefix == shared
+    assert bool(prompt.attention_mask[:, :shared].all()) and not bool(prompt.attention_mask.all())
+    assert prompt.input_ids[0, :shared].tolist() == prompt.input_ids[1, :shared].tolist()
     choices = laid_out["choice_tokens"]
     assert choices.question_of.tolist() == [0, 0] and choices.input_ids[0, 0] == prompts.answer_ids("box")[0]
     drafts = laid_out["answer_drafts"]
@@ -88,3 +93,18 @@ def test_the_layouts_lay_out_each_use_of_the_same_prompts(prompts):
         PromptLayouts(prompts, ["answer", "choices"])
     with pytest.raises(ValueError, match="unknown layouts"):
         PromptLayouts(prompts, ["subgraph"])
+
+
+def test_the_shared_prefix_stops_where_rows_differ_or_a_token_is_scored(prompts):
+    from dygenc.data.prompts import PromptInput, PromptLayouts
+
+    def shared(*questions: str) -> int:
+        inputs = [PromptInput(q, "yes", [], [], soft_tokens=0) for q in questions]
+        return PromptLayouts(prompts, ["answer"])(inputs)["answer_tokens"].shared_prefix
+
+    before = len(prompts.before_user)
+    assert shared("Did they open the door?", "Did they close it?") == before + len(prompts.plain("Did they"))
+    assert shared("Where is it?", "What is it?") == before
+    # one row alone: its whole prompt but the position that predicts the answer's first token
+    question = "Did they open the door?"
+    assert shared(question) == before + len(prompts.plain(question)) + len(prompts.after_user) - 1

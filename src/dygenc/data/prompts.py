@@ -40,7 +40,10 @@ class TokenBatch:
     ``question_of[r]`` (one row per question, or one per answer choice).
 
     Soft tokens and scored tokens are addressed by flat indices (row * T + position) computed at
-    collate time, so that the model gathers and scatters without any host round trip.
+    collate time, so that the model gathers and scatters without any host round trip. The first
+    ``shared_prefix`` positions hold the same tokens in every row (the template and the text before
+    the graph), none of them soft or scored: the LLM may run them once for all rows. Left padding
+    comes after them, so that the prompts still end together.
     """
 
     input_ids: Tensor  # [R, T]
@@ -51,13 +54,15 @@ class TokenBatch:
     target_pos: Tensor  # [N] flat positions whose *next* token is scored (empty without targets)
     targets: Tensor  # [N] the scored token ids
     target_row: Tensor  # [N] the row of each scored token
+    shared_prefix: int = 0
 
     @property
     def rows(self) -> int:
         return int(self.input_ids.shape[0])
 
     def to(self, device) -> TokenBatch:
-        return TokenBatch(**{name: value.to(device) for name, value in vars(self).items()})
+        moved = {name: value.to(device) for name, value in vars(self).items() if isinstance(value, Tensor)}
+        return TokenBatch(**moved, shared_prefix=self.shared_prefix)
 
 
 @dataclass
@@ -183,16 +188,20 @@ class PromptBuilder:
     def layout(self, prompts: list[EncodedPrompt], question_of: list[int], n_soft: int, left_pad: bool) -> TokenBatch:
         """Pads R encoded prompts (each continued by its ``answer_ids``, which become the targets) into
         one :class:`TokenBatch`. Left padding puts every prompt's end at the last position, as
-        generation needs; right padding keeps the answer positions of teacher forcing simple."""
+        generation needs; right padding keeps the answer positions of teacher forcing simple. Either
+        way the rows' common prefix (``shared_prefix``) stays at the start, left padding after it."""
         sequences = [p.input_ids + p.answer_ids for p in prompts]
         width = max(len(s) for s in sequences)
+        shared = _shared_prefix(prompts)
         ids = torch.full((len(prompts), width), self.pad_id, dtype=torch.long)
         mask = torch.zeros((len(prompts), width), dtype=torch.long)
         soft_dst, soft_src, target_pos, targets, target_row = [], [], [], [], []
         for r, (prompt, sequence) in enumerate(zip(prompts, sequences)):
             offset = width - len(sequence) if left_pad else 0
-            ids[r, offset : offset + len(sequence)] = torch.tensor(sequence)
-            mask[r, offset : offset + len(sequence)] = 1
+            ids[r, :shared] = torch.tensor(sequence[:shared], dtype=torch.long)
+            ids[r, offset + shared : offset + len(sequence)] = torch.tensor(sequence[shared:])
+            mask[r, :shared] = 1
+            mask[r, offset + shared : offset + len(sequence)] = 1
             for slot, position in enumerate(prompt.soft_slots):
                 soft_dst.append(r * width + offset + position)
                 soft_src.append(question_of[r] * n_soft + slot)
@@ -214,7 +223,19 @@ class PromptBuilder:
             longs(target_pos),
             longs(targets),
             longs(target_row),
+            shared,
         )
+
+
+def _shared_prefix(prompts: list[EncodedPrompt]) -> int:
+    """How many leading tokens all prompts have in common, short of a soft slot and of each prompt's
+    last token (whose output predicts the answer's first token)."""
+    first = prompts[0].input_ids
+    shared = len(first) - 1
+    for prompt in prompts:
+        same = next((i for i, (a, b) in enumerate(zip(first, prompt.input_ids)) if a != b), len(prompt.input_ids))
+        shared = min(shared, same, len(prompt.input_ids) - 1, prompt.soft_slots.start if prompt.soft_slots else shared)
+    return max(shared, 0)
 
 
 @dataclass

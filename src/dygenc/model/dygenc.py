@@ -32,6 +32,7 @@ from dygenc.model.llm import (
     Prefix,
     continuation_logprobs,
     greedy_decode,
+    shared_prefix_cache,
     text_to_embedding_map,
 )
 from dygenc.model.llm import prefill as prefill_llm
@@ -209,13 +210,30 @@ class DyGEnc(nn.Module):
         return flat.view_as(embeds)
 
     # -- scoring and generation ---------------------------------------------------------------------
-    def forward(self, batch: Batch, tokens: TokenBatch, soft: Tensor | None = None) -> Tensor:
+    def forward(
+        self, batch: Batch, tokens: TokenBatch, soft: Tensor | None = None, share_prefix: bool = True
+    ) -> Tensor:
         """Logits [N, vocabulary] of the layout's N scored tokens (``tokens.targets``), projecting the
         hidden states to the vocabulary at those positions only. ``soft`` reuses soft tokens already
-        computed for the batch (several layouts of the same questions)."""
+        computed for the batch (several layouts of the same questions). ``share_prefix`` runs the
+        rows' common prefix (``tokens.shared_prefix``) once and the rest of every row after it."""
         embeds = self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft)
-        hidden = self._base.get_decoder()(inputs_embeds=embeds, attention_mask=tokens.attention_mask).last_hidden_state
-        return self._base.get_output_embeddings()(hidden.flatten(0, 1)[tokens.target_pos])
+        decoder = self._base.get_decoder()
+        rows, width = tokens.input_ids.shape
+        # a checkpointed layer would write its keys into the cache again when it recomputes
+        shared = tokens.shared_prefix if share_prefix and rows > 1 and not self._base.is_activation_checkpointing else 0
+        if not shared:
+            hidden = decoder(inputs_embeds=embeds, attention_mask=tokens.attention_mask).last_hidden_state
+            return self._base.get_output_embeddings()(hidden.flatten(0, 1)[tokens.target_pos])
+        hidden = decoder(
+            inputs_embeds=embeds[:, shared:],
+            attention_mask=tokens.attention_mask,
+            cache=shared_prefix_cache(self._base, embeds, shared),
+            use_cache=True,
+        ).last_hidden_state  # [R, T - shared, d]
+        row, position = tokens.target_pos // width, tokens.target_pos % width
+        scored = row * (width - shared) + position - shared
+        return self._base.get_output_embeddings()(hidden.flatten(0, 1)[scored])
 
     @torch.no_grad()
     def prefill(self, batch: Batch, soft: Tensor | None = None, drafted: bool = False) -> Prefix:
@@ -223,7 +241,8 @@ class DyGEnc(nn.Module):
         ``drafted`` also verifies ``batch.answer_drafts`` in the same forward (for :meth:`generate` alone)."""
         tokens = batch.prompt_tokens
         embeds = self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft)
-        return prefill_llm(self._base, embeds, tokens.attention_mask, batch.answer_drafts if drafted else None)
+        drafts = batch.answer_drafts if drafted else None
+        return prefill_llm(self._base, embeds, tokens.attention_mask, drafts, tokens.shared_prefix)
 
     @torch.no_grad()
     def choice_logprobs(self, batch: Batch, prefix: Prefix) -> Tensor:

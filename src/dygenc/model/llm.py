@@ -222,24 +222,43 @@ class CopyLogitsProcessor:
 DRAFT_TOKENS = 48
 
 
-@torch.no_grad()
-def prefill(llm: nn.Module, embeds: Tensor, attention_mask: Tensor, drafts: list[AnswerDrafts] | None = None) -> Prefix:
-    """embeds: [B, T, d] left-padded prompts; attention_mask: [B, T]. Positions follow ``generate``:
-    the mask's running count. ``drafts`` (per row, what an answer may copy) go into the same forward
-    as a trie after the prompt, so that an answer a draft spells is verified by the prompt's own
-    forward (see :func:`greedy_decode`); such a prefix cannot score choices."""
+def shared_prefix_cache(llm: nn.Module, embeds: Tensor, shared: int):
+    """A KV cache of the first ``shared`` positions of ``embeds`` [R, T, d], which are the same in
+    every row and attend to nothing after them: run once, for one row, and repeated for all R. The
+    rows continue from it; gradients flow back through the repeat."""
     from transformers import DynamicCache
 
+    cache = DynamicCache(config=llm.config)
+    if shared:
+        llm.get_decoder()(inputs_embeds=embeds[:1, :shared], cache=cache, use_cache=True)
+        cache.batch_repeat_interleave(embeds.shape[0])
+    return cache
+
+
+@torch.no_grad()
+def prefill(
+    llm: nn.Module,
+    embeds: Tensor,
+    attention_mask: Tensor,
+    drafts: list[AnswerDrafts] | None = None,
+    shared: int = 0,
+) -> Prefix:
+    """embeds: [B, T, d] prompts left-padded after their common first ``shared`` positions (run once
+    for all rows: :func:`shared_prefix_cache`); attention_mask: [B, T]. Positions follow
+    ``generate``: the mask's running count. ``drafts`` (per row, what an answer may copy) go into the
+    same forward as a trie after the prompt, so that an answer a draft spells is verified by the
+    prompt's own forward (see :func:`greedy_decode`); such a prefix cannot score choices."""
     mask = attention_mask.long()
     position = (mask.cumsum(-1) - 1).masked_fill(mask == 0, 0)
     full = bool(mask.all())
-    cache = DynamicCache(config=llm.config)
     rows, length = mask.shape
+    shared = shared if rows > 1 else 0
+    cache = shared_prefix_cache(llm, embeds, shared)
     if not drafts or not _trees_supported(llm) or _share(rows) == 0:
         hidden = llm.get_decoder()(
-            inputs_embeds=embeds,
+            inputs_embeds=embeds[:, shared:],
             attention_mask=None if full else mask,
-            position_ids=position,
+            position_ids=position[:, shared:],
             cache=cache,
             use_cache=True,
         ).last_hidden_state
@@ -255,14 +274,15 @@ def prefill(llm: nn.Module, embeds: Tensor, attention_mask: Tensor, drafts: list
     depth = _depths([trie.parents for trie in tries], ids.shape[1], mask.device)
     fed = torch.cat([mask, fed], dim=1)
     hidden = llm.get_decoder()(
-        inputs_embeds=torch.cat([embeds, llm.get_input_embeddings()(ids).to(embeds.dtype)], dim=1),
-        attention_mask=_attention_mask(llm, _tree_mask(parents, fed)),
-        position_ids=torch.cat([position, position[:, -1:] + depth], dim=1),
+        inputs_embeds=torch.cat([embeds[:, shared:], llm.get_input_embeddings()(ids).to(embeds.dtype)], dim=1),
+        attention_mask=_attention_mask(llm, _tree_mask(parents, fed)[:, :, shared:]),
+        position_ids=torch.cat([position[:, shared:], position[:, -1:] + depth], dim=1),
         cache=cache,
         use_cache=True,
-    ).last_hidden_state  # [B, T + W, d]
-    logits = llm.get_output_embeddings()(hidden[:, length - 1])
-    greedy = llm.get_output_embeddings()(hidden[:, length:].flatten(0, 1)).argmax(-1).view(rows, -1).tolist()
+    ).last_hidden_state  # [B, T - shared + W, d]
+    prompt_end = length - shared
+    logits = llm.get_output_embeddings()(hidden[:, prompt_end - 1])
+    greedy = llm.get_output_embeddings()(hidden[:, prompt_end:].flatten(0, 1)).argmax(-1).view(rows, -1).tolist()
     accepted, advanced = [], []
     for row, (trie, first) in enumerate(zip(tries, logits.argmax(-1).tolist())):
         nodes, spelled = _verify(trie, first, greedy[row], fed[row, length:])
