@@ -206,9 +206,12 @@ def test_gradient_checkpointing_recomputes_each_llm_layer_in_backward(llama3, pr
         seen = []
         activation.register_forward_hook(lambda *_, seen=seen: seen.append(1))
         loss, _ = module.loss(data.batch(data.questions("train", 4), params.model, prompts, layouts=("answer",)))
+        in_forward = len(seen)
         loss.backward()
-        calls.append(len(seen))
-    assert calls == [1, 2]
+        calls.append((in_forward, len(seen) - in_forward))
+    # without checkpointing the rows' common prefix runs apart from the rest of the rows; with it, whole
+    # rows (a recomputed layer would write the prefix's keys into the cache again), recomputed in backward
+    assert calls == [(2, 0), (1, 1)]
 
 
 def test_a_training_run_and_an_answer_with_both_models(llama3, modernbert, prepared, tmp_path, monkeypatch, capsys):
