@@ -195,12 +195,12 @@ class PromptBuilder:
         shared = _shared_prefix(prompts)
         ids = torch.full((len(prompts), width), self.pad_id, dtype=torch.long)
         mask = torch.zeros((len(prompts), width), dtype=torch.long)
+        ids[:, :shared] = torch.tensor(sequences[0][:shared], dtype=torch.long)
+        mask[:, :shared] = 1
         soft_dst, soft_src, target_pos, targets, target_row = [], [], [], [], []
         for r, (prompt, sequence) in enumerate(zip(prompts, sequences)):
             offset = width - len(sequence) if left_pad else 0
-            ids[r, :shared] = torch.tensor(sequence[:shared], dtype=torch.long)
             ids[r, offset + shared : offset + len(sequence)] = torch.tensor(sequence[shared:])
-            mask[r, :shared] = 1
             mask[r, offset + shared : offset + len(sequence)] = 1
             for slot, position in enumerate(prompt.soft_slots):
                 soft_dst.append(r * width + offset + position)
@@ -233,8 +233,9 @@ def _shared_prefix(prompts: list[EncodedPrompt]) -> int:
     first = prompts[0].input_ids
     shared = len(first) - 1
     for prompt in prompts:
-        same = next((i for i, (a, b) in enumerate(zip(first, prompt.input_ids)) if a != b), len(prompt.input_ids))
-        shared = min(shared, same, len(prompt.input_ids) - 1, prompt.soft_slots.start if prompt.soft_slots else shared)
+        ids = prompt.input_ids
+        same = next((i for i, (a, b) in enumerate(zip(first, ids)) if a != b), len(ids))
+        shared = min(shared, same, len(ids) - 1, *prompt.soft_slots[:1])
     return max(shared, 0)
 
 

@@ -218,21 +218,15 @@ class DyGEnc(nn.Module):
         computed for the batch (several layouts of the same questions). ``share_prefix`` runs the
         rows' common prefix (``tokens.shared_prefix``) once and the rest of every row after it."""
         embeds = self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft)
-        decoder = self._base.get_decoder()
-        rows, width = tokens.input_ids.shape
-        # a checkpointed layer would write its keys into the cache again when it recomputes
-        shared = tokens.shared_prefix if share_prefix and rows > 1 and not self._base.is_activation_checkpointing else 0
-        if not shared:
-            hidden = decoder(inputs_embeds=embeds, attention_mask=tokens.attention_mask).last_hidden_state
-            return self._base.get_output_embeddings()(hidden.flatten(0, 1)[tokens.target_pos])
-        hidden = decoder(
+        cache, shared = shared_prefix_cache(self._base, embeds, tokens.shared_prefix if share_prefix else 0)
+        hidden = self._base.get_decoder()(
             inputs_embeds=embeds[:, shared:],
             attention_mask=tokens.attention_mask,
-            cache=shared_prefix_cache(self._base, embeds, shared),
-            use_cache=True,
+            cache=cache if shared else None,
+            use_cache=bool(shared),
         ).last_hidden_state  # [R, T - shared, d]
-        row, position = tokens.target_pos // width, tokens.target_pos % width
-        scored = row * (width - shared) + position - shared
+        # flat position row * T + p of the whole rows is row * (T - shared) + p - shared here
+        scored = tokens.target_pos - (tokens.target_pos // tokens.input_ids.shape[1] + 1) * shared
         return self._base.get_output_embeddings()(hidden.flatten(0, 1)[scored])
 
     @torch.no_grad()

@@ -222,17 +222,21 @@ class CopyLogitsProcessor:
 DRAFT_TOKENS = 48
 
 
-def shared_prefix_cache(llm: nn.Module, embeds: Tensor, shared: int):
+def shared_prefix_cache(llm: nn.Module, embeds: Tensor, shared: int) -> tuple[object, int]:
     """A KV cache of the first ``shared`` positions of ``embeds`` [R, T, d], which are the same in
     every row and attend to nothing after them: run once, for one row, and repeated for all R. The
-    rows continue from it; gradients flow back through the repeat."""
+    rows continue from it; gradients flow back through the repeat. -> (the cache, the positions it
+    holds: none for a single row, nor under activation checkpointing with gradients on, where a
+    recomputed layer would write its keys into the cache again)."""
     from transformers import DynamicCache
 
+    if embeds.shape[0] == 1 or (torch.is_grad_enabled() and llm.is_activation_checkpointing):
+        shared = 0
     cache = DynamicCache(config=llm.config)
     if shared:
         llm.get_decoder()(inputs_embeds=embeds[:1, :shared], cache=cache, use_cache=True)
         cache.batch_repeat_interleave(embeds.shape[0])
-    return cache
+    return cache, shared
 
 
 @torch.no_grad()
@@ -252,8 +256,7 @@ def prefill(
     position = (mask.cumsum(-1) - 1).masked_fill(mask == 0, 0)
     full = bool(mask.all())
     rows, length = mask.shape
-    shared = shared if rows > 1 else 0
-    cache = shared_prefix_cache(llm, embeds, shared)
+    cache, shared = shared_prefix_cache(llm, embeds, shared)
     if not drafts or not _trees_supported(llm) or _share(rows) == 0:
         hidden = llm.get_decoder()(
             inputs_embeds=embeds[:, shared:],
