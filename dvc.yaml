@@ -98,8 +98,8 @@ stages:
       - runtime.num_workers
       - runtime.max_graphs
       - runtime.deterministic
-      - mlflow.tracking_uri
-      - mlflow.experiment
+      # not mlflow.tracking_uri / experiment: where its run is logged changes nothing it computes, and a
+      # grid variant that logs to the store by its absolute path reuses stage 1 from DVC's run cache
     outs:
       - artifacts/align
       - metrics/align.json:

@@ -18,6 +18,9 @@ PROBE = Path(__file__).resolve().parent / "stage_probe.py"
 STAGES = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
 # loaded by the `evaluate` library from their folder (as evaluate modules), not imported
 EVALUATE_MODULES = "src/dygenc/evaluation/metrics"
+# where a stage logs its run, not what it computes: a grid variant, which names the store by its
+# absolute path, then takes stage 1 from DVC's run cache instead of running it again
+LOGGING_ONLY = {"align": ("mlflow.tracking_uri", "mlflow.experiment")}
 
 
 @pytest.fixture(scope="module")
@@ -45,10 +48,12 @@ def covered(key: str, declared: list[str]) -> bool:
 def test_dvc_yaml_declares_exactly_the_params_a_stage_reads(reads, name):
     declared = [p for entry in STAGES[name].get("params", []) for p in ([entry] if isinstance(entry, str) else entry)]
     read = reads[name]["params"]
-    undeclared = [key for key in read if not covered(key, declared)]
+    undeclared = [key for key in read if not covered(key, [*declared, *LOGGING_ONLY.get(name, ())])]
     assert not undeclared, f"stage {name} reads {undeclared}, which dvc.yaml does not list in its params"
     unread = [d for d in declared if not any(covered(key, [d]) for key in read)]
     assert not unread, f"dvc.yaml lists params {unread} for stage {name}, which it never reads"
+    stale = [d for d in LOGGING_ONLY.get(name, ()) if not any(covered(key, [d]) for key in read)]
+    assert not stale, f"stage {name} no longer reads {stale}: drop them from LOGGING_ONLY"
 
 
 @pytest.mark.parametrize("name", list(STAGES))
