@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import re
 import shlex
-import subprocess
 import sys
 from pathlib import Path
 
@@ -382,9 +381,9 @@ def dvc_calls(monkeypatch: pytest.MonkeyPatch, dvc_envs) -> list[list[str]]:
     def record(command, **kwargs):
         calls.append(command)
         dvc_envs.append(kwargs.get("env") or {})
-        return subprocess.CompletedProcess(command, 0)
+        return 0
 
-    monkeypatch.setattr("dygenc.ablation.subprocess.run", record)
+    monkeypatch.setattr("dygenc.ablation.run_tool", record)
     return calls
 
 
@@ -433,9 +432,9 @@ def test_a_failing_experiment_stops_the_grid_naming_it(tmp_path, monkeypatch):
 
     def fail(command, **kwargs):
         calls.append(command)
-        return subprocess.CompletedProcess(command, 255)
+        return 255
 
-    monkeypatch.setattr("dygenc.ablation.subprocess.run", fail)
+    monkeypatch.setattr("dygenc.ablation.run_tool", fail)
     params = write_params(tmp_path, f"sqlite:///{tmp_path}/mlflow.db")
     with pytest.raises(SystemExit, match=r"grid temporal: `dvc exp run` of temporal-te exited with 255"):
         main(["--params", str(params), "grid", "run", "temporal"])

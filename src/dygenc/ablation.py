@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import copy
 import shlex
-import subprocess
 from pathlib import Path
 
 import yaml
 
-from dygenc.environment import tool_command, tool_env
+from dygenc.environment import run_tool, tool_command, tool_env
 from dygenc.evaluation.metrics import STAR_TYPES
 from dygenc.params import PROFILES, Params, ParamsError, from_dict, overlay_settings, set_dotted, to_dict
 from dygenc.tracking import tracking_uri
@@ -199,7 +198,7 @@ def run_grid(
     for command in commands:
         log(shlex.join(command))
         if not dry_run:  # the DVC of this environment, whose stage commands find this environment's dygenc
-            code = subprocess.run(tool_command(*command), env=tool_env()).returncode
+            code = run_tool(tool_command(*command), env=tool_env())
             if code:
                 raise SystemExit(f"grid {name}: `dvc exp run` of {command[command.index('-n') + 1]} exited with {code}")
     if queue and not dry_run:
