@@ -91,3 +91,28 @@ def test_duplicate_episode_ids_are_refused(tmp_path):
     write(tmp_path, episode(), episode())
     with pytest.raises(DataError, match="train.jsonl:2: episode id 'kitchen-1' appears twice"):
         list(read_episodes(tmp_path, "train", DropCounts()))
+
+
+def test_an_episode_written_by_hand_across_lines_is_read_as_one_json_document(tmp_path):
+    """A pretty-printed object, or an array of them, is read whole; its errors name the line and
+    column of the document, or the record."""
+    (tmp_path / "train.jsonl").write_text(json.dumps(episode(), indent=2))
+    (ep,) = read_episodes(tmp_path, "train", DropCounts())
+    assert (ep.episode_id, [f.t for f in ep.frames]) == ("kitchen-1", [0.0, 6.0])
+
+    (tmp_path / "train.jsonl").write_text(json.dumps([episode(), episode(episode_id="kitchen-2")], indent=2))
+    assert [e.episode_id for e in read_episodes(tmp_path, "train", DropCounts())] == ["kitchen-1", "kitchen-2"]
+
+    (tmp_path / "train.jsonl").write_text(json.dumps([episode(), episode(frames=[])], indent=2))
+    with pytest.raises(DataError, match=r"train.jsonl: record 2: episode kitchen-1 has no frames"):
+        list(read_episodes(tmp_path, "train", DropCounts()))
+
+    (tmp_path / "train.jsonl").write_text('{\n  "episode_id": "kitchen-1",\n  "frames": [,]\n}\n')
+    with pytest.raises(DataError, match=r"train.jsonl: malformed JSON at line 3 column 14: Expecting value$"):
+        list(read_episodes(tmp_path, "train", DropCounts()))
+
+
+def test_a_jsonl_record_that_goes_on_past_its_line_is_refused_naming_the_line(tmp_path):
+    write(tmp_path, episode(), '{"episode_id": "kitchen-2",\n', '"frames": []}\n')
+    with pytest.raises(DataError, match=r"train.jsonl:2: malformed JSON .*\(a record of a JSONL file is one line\)$"):
+        list(read_episodes(tmp_path, "train", DropCounts()))

@@ -15,7 +15,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="models:/dygenc@champion",
         help="models:/NAME@ALIAS, models:/NAME/VERSION, runs:/... or a folder",
     )
-    parser.add_argument("--episode", type=Path, required=True, help="episode JSONL file (one episode per line)")
+    parser.add_argument(
+        "--episode",
+        type=Path,
+        required=True,
+        help="episode file: JSONL (one episode per line), or one JSON episode or an array of them",
+    )
     parser.add_argument(
         "--question",
         action="append",

@@ -30,6 +30,7 @@ from dygenc.data.graphs import (
     normalize_times,
 )
 from dygenc.errors import DataError
+from dygenc.io import load_json
 
 
 def parse_episode(obj: object, where: str) -> tuple[str, list[Frame], list[Question]]:
@@ -131,7 +132,10 @@ def _list(obj: dict, name: str, where: str) -> list:
 
 
 def iter_episode_lines(path: Path) -> Iterator[tuple[object, str]]:
-    """(parsed object, "file:line") for every non-blank line of a JSONL file."""
+    """(parsed object, where) for every record of an episode file: each non-blank line of a JSONL
+    file ("file:line"), or, where the first record goes on past its line (one episode written by hand
+    and pretty-printed), the file as one JSON document: that object ("file"), or each object of that
+    array ("file: record i")."""
     if not path.is_file():
         raise DataError(f"missing file {path}")
     seen = False
@@ -139,14 +143,32 @@ def iter_episode_lines(path: Path) -> Iterator[tuple[object, str]]:
         for lineno, line in enumerate(handle, 1):
             if not line.strip():
                 continue
-            seen = True
             where = f"{path}:{lineno}"
             try:
-                yield json.loads(line), where
+                record = json.loads(line)
             except json.JSONDecodeError as err:
-                raise DataError(f"{where}: malformed JSON at column {err.colno}: {err.msg}") from None
+                unfinished = err.pos >= len(line.rstrip())  # the record goes on past its line
+                if unfinished and not seen:
+                    yield from _document_records(path)
+                    return
+                hint = " (a record of a JSONL file is one line)" if unfinished else ""
+                raise DataError(f"{where}: malformed JSON at column {err.colno}: {err.msg}{hint}") from None
+            seen = True
+            yield record, where
     if not seen:
         raise DataError(f"{path} is empty")
+
+
+def _document_records(path: Path) -> Iterator[tuple[object, str]]:
+    """The records of a file that holds one JSON document: an object, or an array of them."""
+    document = load_json(path)
+    if not isinstance(document, list):
+        yield document, str(path)
+        return
+    if not document:
+        raise DataError(f"{path} is empty")
+    for i, record in enumerate(document, 1):
+        yield record, f"{path}: record {i}"
 
 
 def split_files(raw: Path, split: str) -> list[Path]:
