@@ -120,7 +120,7 @@ def enable_gradient_checkpointing(llm: nn.Module) -> None:
     mode only): activation memory falls from all of a layer's intermediates to one [rows, T, d_llm]
     tensor per layer, for one more forward pass of the LLM. Non-reentrant checkpointing needs no
     input that requires grad, so the frozen embeddings need no ``enable_input_require_grads``."""
-    llm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    llm.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
 
 
 @torch.no_grad()
