@@ -328,6 +328,10 @@ ORACLE = [
     (rf"What did they (?P<v>{V})", lambda s, m: one(s.verbed(VERB_OF_BASE[m["v"]]))),
     (rf"Did they (?P<v>{V}) the (?P<o>\w+)", lambda s, m: yes(m["o"] in s.verbed(VERB_OF_BASE[m["v"]]))),
     (
+        rf"Did they (?P<v>{V}) the (?P<o>\w+) (?P<w>before|after) (?P<a>{A})",
+        lambda s, m: yes(m["o"] in s.verbed(VERB_OF_BASE[m["v"]], s.side(m["w"], m["a"]))),
+    ),
+    (
         rf"Did they (?P<v>{V}) the (?P<x>\w+) or the (?P<y>\w+)",
         lambda s, m: one({m["x"], m["y"]} & s.verbed(VERB_OF_BASE[m["v"]])),
     ),

@@ -462,6 +462,8 @@ TEMPLATES = (
     Template("act_or_choose", ("action-recognition",), "action", "choose", False, 3, 0.05),
     # whether an action on an object in view was done: a "no" often another verb on an object acted on
     Template("act_exists", ("action-recognition", "exists"), "action", "verify", True, 2, 0.10),
+    # ... before / after another: a "no" mostly the same action on the other side of it
+    Template("act_exists_time", ("action-recognition", "exists", "sequencing"), "action", "verify", True, 4, 0.06),
 )
 _TEMPLATE = {t.name: t for t in TEMPLATES}
 
@@ -873,6 +875,29 @@ class VideoQuestions:
         text = f"Did they {self.classes.world.verb_forms[verb][0]} the {self.classes.name[obj]}?"
         program = f"Exists({action}, Iterate(video, actions))"
         grounding = self._whole(text, {f"the {self.classes.name[obj]}": self.object_ids(obj, self.all)})
+        return Rendered(text, program, f"yes-no-{action}", grounding)
+
+    def _c_act_exists_time(self):
+        # a "no" is an action done on the other side only, or another verb on an object acted on this side
+        for span, when, frames in self.ranges:
+            acted = {s.action.obj for s in self.video.actions if s.first in frames}
+            for obj in sorted({s.action.obj for s in self.video.actions}):
+                for verb in self.classes.world.object_verbs.get(obj, ()):
+                    action = self.classes.world.action(verb, obj)
+                    if verb in self.classes.relation_verbs or action == span.action:
+                        continue
+                    runs = [self.action_frames(s) for s in self.video.actions if s.action == action]
+                    inside = any(r.start >= frames.start and r.stop <= frames.stop for r in runs)
+                    apart = not any(r.start < frames.stop and frames.start < r.stop for r in runs)
+                    if inside or (apart and (runs or obj in acted)):  # partly on each side: neither answer
+                        yield _yes_no(inside), (verb, obj, span, when)
+
+    def _r_act_exists_time(self, verb, obj, span, when):
+        frames = self._range(span, when)
+        action = self.classes.action_id[self.classes.world.action(verb, obj)]
+        text = f"Did they {self.classes.world.verb_forms[verb][0]} the {self.classes.name[obj]} {when} {self.classes.named_action(span.action)}?"
+        program = f"Exists({action}, Iterate({_iterate(when, span)}, actions))"
+        grounding = self._temporal(text, span, when, {f"the {self.classes.name[obj]}": self.object_ids(obj, frames)})
         return Rendered(text, program, f"yes-no-{action}", grounding)
 
     def _durations(self):
