@@ -413,6 +413,29 @@ def test_action_questions_deny_other_actions_on_objects_in_view():
     assert answers["Yes"] and other_verb > 0.2 * answers["No"]
 
 
+def test_timed_action_questions_deny_the_action_on_the_other_side_of_the_named_one():
+    """*Did they take the cup after opening the door?* is yes where a run of taking the cup lies
+    wholly after the opening; a *no* is that action done before it only, or another verb on an object
+    acted on after it; an action with frames on both sides is never asked."""
+    rng = random.Random(0)
+    answers, other_side = Counter(), 0
+    for i in range(30):
+        video = make_video(f"V{i}", rng)
+        maker = VideoQuestions(video, "train")
+        for answer, (verb, obj, span, when) in maker.candidates("act_exists_time"):
+            frames = maker._range(span, when)
+            runs = [maker.action_frames(s) for s in video.actions if (s.action.verb, s.action.obj) == (verb, obj)]
+            inside = [r for r in runs if r.start >= frames.start and r.stop <= frames.stop]
+            assert (answer == "Yes") == bool(inside)
+            if answer == "No":
+                assert not any(set(r) & set(frames) for r in runs)
+                other_side += bool(runs)
+            question = maker.render("act_exists_time", (verb, obj, span, when)).question
+            assert question.endswith(f" {when} {maker.classes.named_action(span.action)}?"), question
+            answers[answer] += 1
+    assert answers["Yes"] and other_side > 0.2 * answers["No"]
+
+
 def test_short_videos_are_a_few_actions_one_frame_per_state():
     rng = random.Random(1)
     for i in range(20):
