@@ -462,7 +462,7 @@ TEMPLATES = (
     Template("act_or_choose", ("action-recognition",), "action", "choose", False, 3, 0.05),
     # whether an action on an object in view was done: a "no" often another verb on an object acted on
     Template("act_exists", ("action-recognition", "exists"), "action", "verify", True, 2, 0.10),
-    # ... before / after another: a "no" mostly the same action on the other side of it
+    # ... before / after another: a "no" the same action on the other side only, or another verb that side
     Template("act_exists_time", ("action-recognition", "exists", "sequencing"), "action", "verify", True, 4, 0.06),
 )
 _TEMPLATE = {t.name: t for t in TEMPLATES}
