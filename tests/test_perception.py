@@ -16,7 +16,7 @@ import yaml
 from conftest import write_project_params
 
 from dygenc.cli import main
-from dygenc.data.episodes import iter_episode_lines, parse_episode
+from dygenc.data.episodes import iter_episode_records, parse_episode
 from dygenc.model.llm import packaged_gguf
 
 CAPTIONS = [
@@ -107,7 +107,7 @@ def test_method2_turns_captions_into_an_episode_that_answer_accepts_and_a_rerun_
         == 0
     )
 
-    [(episode, where)] = list(iter_episode_lines(out))
+    [(episode, where)] = list(iter_episode_records(out))
     episode_id, frames, asked = parse_episode(episode, where)  # what `dygenc answer` runs on each line
     assert episode_id == "kitchen" and asked[0].question == QUESTION["question"] and frames
     times = [f["t"] for f in episode["frames"]]
@@ -139,7 +139,7 @@ def test_method2_turns_captions_into_an_episode_that_answer_accepts_and_a_rerun_
     )
     again = provenance_of(out)["totals"]
     assert again["requests"] == {"llm": 0} and again["cache_hits"]["llm"] == len(CAPTIONS)
-    assert list(iter_episode_lines(out))[0][0] == episode
+    assert list(iter_episode_records(out))[0][0] == episode
 
 
 def test_method3_sends_the_image_and_schema_and_a_text_only_model_gives_a_clear_error(llama_server, tmp_path, capsys):

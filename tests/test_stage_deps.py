@@ -48,12 +48,11 @@ def covered(key: str, declared: list[str]) -> bool:
 def test_dvc_yaml_declares_exactly_the_params_a_stage_reads(reads, name):
     declared = [p for entry in STAGES[name].get("params", []) for p in ([entry] if isinstance(entry, str) else entry)]
     read = reads[name]["params"]
-    undeclared = [key for key in read if not covered(key, [*declared, *LOGGING_ONLY.get(name, ())])]
+    allowed = [*declared, *LOGGING_ONLY.get(name, ())]
+    undeclared = [key for key in read if not covered(key, allowed)]
     assert not undeclared, f"stage {name} reads {undeclared}, which dvc.yaml does not list in its params"
-    unread = [d for d in declared if not any(covered(key, [d]) for key in read)]
-    assert not unread, f"dvc.yaml lists params {unread} for stage {name}, which it never reads"
-    stale = [d for d in LOGGING_ONLY.get(name, ()) if not any(covered(key, [d]) for key in read)]
-    assert not stale, f"stage {name} no longer reads {stale}: drop them from LOGGING_ONLY"
+    unread = [d for d in allowed if not any(covered(key, [d]) for key in read)]
+    assert not unread, f"dvc.yaml or LOGGING_ONLY lists params {unread} for stage {name}, which it never reads"
 
 
 @pytest.mark.parametrize("name", list(STAGES))

@@ -40,12 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace, params: Params) -> None:
-    from dygenc.data.episodes import iter_episode_lines
+    from dygenc.data.episodes import iter_episode_records
     from dygenc.errors import DataError
     from dygenc.registry import load_registered
 
     model = load_registered(args.model, params)
-    for obj, where in iter_episode_lines(args.episode):
+    for obj, where in iter_episode_records(args.episode):
         records = [{"episode": obj, "question": q} for q in args.question] if args.question else [{"episode": obj}]
         try:
             answers = model.predict(records, retrieval=args.retrieval, explain=args.explain)

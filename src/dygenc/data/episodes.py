@@ -131,7 +131,7 @@ def _list(obj: dict, name: str, where: str) -> list:
     return value
 
 
-def iter_episode_lines(path: Path) -> Iterator[tuple[object, str]]:
+def iter_episode_records(path: Path) -> Iterator[tuple[object, str]]:
     """(parsed object, where) for every record of an episode file: each non-blank line of a JSONL
     file ("file:line"), or, where the first record goes on past its line (one episode written by hand
     and pretty-printed), the file as one JSON document: that object ("file"), or each object of that
@@ -189,7 +189,7 @@ def read_episodes(raw: Path, split: str, counts: DropCounts, max_graphs: int | N
     """Episodes of one split; an episode without questions is counted as skipped."""
     seen_ids: set[str] = set()
     for path in split_files(Path(raw), split):
-        for obj, where in iter_episode_lines(path):
+        for obj, where in iter_episode_records(path):
             episode_id, frames, questions = parse_episode(obj, where)
             if episode_id in seen_ids:
                 raise DataError(f"{where}: episode id {episode_id!r} appears twice")

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from dygenc.data.episodes import iter_episode_lines, parse_episode
+from dygenc.data.episodes import iter_episode_records, parse_episode
 from dygenc.data.graphs import answer_matches
 from dygenc.errors import DataError
 from dygenc.evaluation.metrics import text_metrics
@@ -21,11 +21,11 @@ def score(episodes: Path, answers: Path, bertscore_model: str) -> dict:
     """Pairs every answer line (``episode_id``, ``question``, ``answer``) with the reference answer of
     the same question in ``episodes``; a question without a reference is a :class:`DataError`."""
     references: dict[tuple[str, str], str] = {}
-    for obj, where in iter_episode_lines(episodes):
+    for obj, where in iter_episode_records(episodes):
         episode_id, _, questions = parse_episode(obj, where)  # answers in their scoring form, as evaluate has them
         references.update({(episode_id, q.question): q.answer for q in questions if q.answer is not None})
     predictions, truths = [], []
-    for obj, where in iter_episode_lines(answers):
+    for obj, where in iter_episode_records(answers):
         key = (str(obj.get("episode_id")), obj.get("question")) if isinstance(obj, dict) else None
         if key not in references:
             raise DataError(

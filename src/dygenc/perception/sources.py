@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
-from dygenc.data.episodes import iter_episode_lines
+from dygenc.data.episodes import iter_episode_records
 from dygenc.errors import DataError
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v")
@@ -120,7 +120,7 @@ def frame_folder_keyframes(folder: Path, interval_s: float, max_side: int, frame
     index_file = folder / FRAME_INDEX
     timed: list[tuple[float, Path]] = []
     if index_file.is_file():
-        for obj, where in iter_episode_lines(index_file):
+        for obj, where in iter_episode_records(index_file):
             if not isinstance(obj, dict) or not isinstance(obj.get("file"), str):
                 raise DataError(f"{where}: each line needs 'file' (a name in {folder}) and 't' (seconds)")
             timed.append((_number(obj, "t", where), folder / obj["file"]))
@@ -147,7 +147,7 @@ def frame_folder_keyframes(folder: Path, interval_s: float, max_side: int, frame
 def caption_keyframes(path: Path, interval_s: float) -> list[KeyFrame]:
     """A JSONL file of ``{"t": seconds, "caption": "..."}`` (optionally ``frame_id``) per key frame."""
     timed: list[tuple[float, tuple[str, str]]] = []
-    for i, (obj, where) in enumerate(iter_episode_lines(path)):
+    for i, (obj, where) in enumerate(iter_episode_records(path)):
         if not isinstance(obj, dict):
             raise DataError(f"{where}: each line must be a JSON object with 't' and 'caption'")
         caption = obj.get("caption")

@@ -21,7 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from dygenc.data.embeddings import Embedder
-from dygenc.data.episodes import iter_episode_lines, parse_episode
+from dygenc.data.episodes import iter_episode_records, parse_episode
 from dygenc.errors import DataError
 from dygenc.io import atomic_file, default_cache_dir, write_json
 from dygenc.params import Params
@@ -45,7 +45,7 @@ def read_questions(path: Path, episode_ids: list[str]) -> dict[str, list[dict]]:
     "choices": [...], "episode_id": ...}`` per line; a line without ``episode_id`` is asked of every
     episode (the paper's template questions)."""
     out: dict[str, list[dict]] = {e: [] for e in episode_ids}
-    for obj, where in iter_episode_lines(path):
+    for obj, where in iter_episode_records(path):
         if not isinstance(obj, dict) or not isinstance(obj.get("question"), str):
             raise DataError(f"{where}: each line needs a 'question' string")
         target = obj.pop("episode_id", None)
