@@ -13,7 +13,6 @@ from dygenc.data.shards import iter_episodes
 from dygenc.sample.agqa import (
     AG_CONTACT,
     NOVEL_PHRASING,
-    PLURAL,
     REL_FORMS,
     VideoQuestions,
     article,
@@ -21,9 +20,9 @@ from dygenc.sample.agqa import (
     split_videos,
     write_agqa_sample,
 )
-from dygenc.sample.phrasing import held_out_forms, trained_forms
+from dygenc.sample.phrasing import held_out_forms, reword, trained_forms
 from dygenc.sample.star import NOVEL_OBJECTS, NOVEL_VERB_FORMS, OBJECT_SYNONYMS, VERB_SYNONYMS
-from dygenc.sample.world import GERUND, HOUSEHOLD, VERB_FORMS
+from dygenc.sample.world import GERUND, HOUSEHOLD, PLURAL, VERB_FORMS
 
 PROJECT = Path(__file__).resolve().parents[1]
 FIELDS = [
@@ -487,7 +486,7 @@ def test_questions_reworded_and_in_held_out_wordings_are_the_same_questions(agqa
     question uses. Everything but the question text is the same as the templates' own data."""
     sizes = {"train": 2500, "test": 900}
     write_agqa_sample(tmp_path / "worded", 3, sizes, reworded=True, novel_phrasing=True)
-    held_out = re.compile(rf"\b(?:{_alternatives(held_out_forms())})\b")
+    held_out = re.compile(rf"\b(?:{'|'.join(held_out_forms())})\b")
     for split in ("train", "test"):
         plain, worded = questions(agqa_dir, split), questions(tmp_path / "worded", split)
         assert list(plain) == list(worded)
@@ -504,6 +503,31 @@ def test_questions_reworded_and_in_held_out_wordings_are_the_same_questions(agqa
         assert not _PARTICLE_LAST.search(record["question"])
     graphs = tmp_path / "worded" / "AGQA_scene_graphs"
     assert (graphs / f"AGQA_{NOVEL_PHRASING}_stsgs.pkl").read_bytes() == (graphs / "AGQA_test_stsgs.pkl").read_bytes()
+
+
+def _wordings(question: str, held_out: bool = False) -> set[str]:
+    return {reword(question, random.Random(i), held_out) for i in range(80)}
+
+
+def test_a_question_about_an_action_is_also_asked_in_the_passive_and_with_its_verbs_joined():
+    """The passive agrees with its thing and leaves out verbs of a preposition (*sit on*); its held-out
+    form is the *get* passive. Two verbs on one thing share it; the first action is also *the first
+    thing they did*. Every wording keeps the question's clause and choices."""
+    timed = _wordings("Did they take the cup after opening the door?")
+    assert {"Was the cup taken after opening the door?", "Was the cup picked up after they opened the door?"} <= timed
+    assert "Were the clothes put down before or after they opened the door?" in _wordings(
+        "Did they put down the clothes before or after opening the door?"
+    )
+    assert "Was the cup or the dish taken?" in _wordings("Did they take the cup or the dish?")
+    assert "What was taken after they opened the door?" in _wordings("What did they take after opening the door?")
+    assert not any(w.startswith("Was") for w in _wordings("Did they sit on the chair?"))
+    assert not any(w.startswith("Was") for w in _wordings("Did they hold a cup after opening the door?"))
+    assert _wordings("Did they eat the sandwich?", held_out=True) == {"Did the sandwich get eaten?"}
+    assert "Did they open or close the laptop?" in _wordings("Did they open the laptop or close it?")
+    assert "Did they put down or take the cup?" in _wordings("Did they put down the cup or take it?")
+    assert "What was the first thing the person did?" in _wordings("What did they do first?")
+    assert "Was opening the door the last thing they did?" in _wordings("Were they opening the door last?")
+    assert "What was the last thing someone did?" in _wordings("What did they do last?", held_out=True)
 
 
 def test_no_trained_wording_uses_an_open_vocabulary_word():

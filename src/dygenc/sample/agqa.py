@@ -64,6 +64,7 @@ from dygenc.sample.phrasing import reword
 from dygenc.sample.world import (
     HOUSEHOLD,
     OBJECTS,
+    PLURAL,
     Action,
     Scene,
     World,
@@ -99,7 +100,6 @@ AG_CONTACT = (
 )
 STATION_SPATIAL = ("in_front_of", "on_the_side_of", "behind")  # where the person stands at a station
 RELATION_ID = {name: f"r{i + 1}" for i, name in enumerate(ATTENTION + AG_SPATIAL + AG_CONTACT)}
-PLURAL = {"clothes", "groceries", "hands"}
 # relations questions ask about: (base form, participle); "contact" is any contact but not_contacting
 REL_FORMS = {
     "contact": ("contact", "contacting"),

@@ -116,6 +116,7 @@ GERUND = {
     "wash": "washing",
     "watch": "watching",
 }
+PLURAL = {"clothes", "groceries", "hands"}  # names that take a plural verb
 PORTABLE = (
     "broom",
     "picture",
