@@ -184,7 +184,7 @@ def held_out_forms() -> list[str]:
 
 
 def trained_forms() -> list[str]:
-    """Every wording training questions may use (the open-vocabulary splits' held-out words are
-    none of them: a test checks)."""
+    """Every wording training questions may use, its groups left out (the open-vocabulary splits'
+    held-out words are none of them: a test checks)."""
     forms = [s.name for s in SUBJECTS_TRAINED] + [f.strip(" ?") for rule in RULES for f in rule.trained]
-    return sorted({f.replace("{w} ", "") for f in forms})
+    return sorted({re.sub(r"\{\w+\} ?", "", f) for f in forms})
