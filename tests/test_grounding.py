@@ -16,11 +16,16 @@ def embedder(tmp_path_factory):
 def test_object_slots_are_the_final_word_runs():
     assert object_slots("The box.") == [("", "The box"), ("The", "box")]
     assert object_slots("took paper/notebook") == [("", "took paper/notebook"), ("took", "paper/notebook")]
-    assert object_slots("put the cup on the table!")[-2:] == [
+    # a run whose second word is an article is a verb or a preposition and its object, not an object
+    assert object_slots("put the cup on the table!") == [
+        ("put the", "cup on the table"),
         ("put the cup on", "the table"),
         ("put the cup on the", "table"),
     ]
-    assert len(object_slots("put the cup on the table!")) == 4 and object_slots("") == []
+    assert object_slots("refrigerating a cup") == [("refrigerating", "a cup"), ("refrigerating a", "cup")]
+    assert [run for _, run in object_slots("holding a crate with a lid")] == ["crate with a lid", "a lid", "lid"]
+    assert object_slots("washing machine") == [("", "washing machine"), ("washing", "machine")]
+    assert object_slots("") == []
 
 
 def test_episode_labels_leave_out_the_person_and_repeats():
@@ -267,3 +272,22 @@ def test_a_grounded_verb_takes_its_training_particle_and_the_answer_keeps_its_ar
     # without the training phrases the generated particle goes, as it always did
     bare = Grounder(embedder, params, RELATIONS)
     assert bare.ground(answers[0], matches[0], frames).grounded == "sat sofa/couch"
+
+
+def test_an_action_phrase_keeps_its_verb_when_the_pointer_finds_another_label(embedder):
+    """*refrigerating a cup* for *What did they do first?*, where the graph path attended to the
+    refrigerator: the refrigerator replaces the phrase's object, not the whole phrase, so the verb
+    is grounded in the refrigerator's action (an answer of the whole phrase replaced would be the
+    object alone); text alone names the cup, and its action."""
+    frames = [
+        Frame("1", 0.0, Graph(("person", "refrigerator", "cup/glass/bottle"), ((0, 1, "open"),))),
+        Frame("2", 1.0, Graph(("person", "cup/glass/bottle"), ((0, 1, "holding, take"),))),
+    ]
+    attention = LabelAttention({"refrigerator": {0: 0.6}, "cup/glass/bottle": {1: 0.2}})
+    pointer = Grounder(embedder, GroundingParams(True, 0.3, 3.0, True, True, 0.0), RELATIONS)
+    (match,) = pointer.match(["refrigerating a cup"], [episode_labels(frames)], [attention])
+    assert match.label == "refrigerator" and match.before == "refrigerating a"
+    assert pointer.ground("refrigerating a cup", match, frames, attention).grounded == "opening a refrigerator"
+    text_only = Grounder(embedder, GroundingParams(True, 0.3, 0.0, True, True, 0.0), RELATIONS)
+    (match,) = text_only.match(["refrigerating a cup"], [episode_labels(frames)])
+    assert text_only.ground("refrigerating a cup", match, frames).grounded == "taking a cup/glass/bottle"

@@ -52,9 +52,15 @@ DETERMINERS = ARTICLES | {"some"}  # what an answer puts before its object ("tak
 def object_slots(answer: str) -> list[tuple[str, str]]:
     """(text kept before, candidate object) for each run of the answer's final words, up to
     ``MAX_SLOT_WORDS``, without the closing punctuation: an answer names its object last
-    ("The box.", "took box", "Took the box.")."""
+    ("The box.", "took box", "Took the box."). A run whose second word is a determiner is not an
+    object: in "refrigerating a cup" or "with a lid" the object follows the determiner, and a label
+    matched to the whole run would drop the verb or the preposition."""
     words = answer.strip().rstrip(".!?,;: ").split()
-    return [(" ".join(words[:i]), " ".join(words[i:])) for i in range(max(0, len(words) - MAX_SLOT_WORDS), len(words))]
+    return [
+        (" ".join(words[:i]), " ".join(words[i:]))
+        for i in range(max(0, len(words) - MAX_SLOT_WORDS), len(words))
+        if i + 1 >= len(words) or words[i + 1].lower() not in DETERMINERS
+    ]
 
 
 def names_plural(label: str) -> bool:
