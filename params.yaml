@@ -17,6 +17,7 @@ sample:                 # the embedded STAR-format sample written by `dygenc sam
   episode_test_questions: 200
   episode_short_share: 0.4      # the share of episodes with 2-3 actions, one frame per graph state (a robot's key frames)
   episode_perceived_share: 0.3  # the share of episodes worded as perception words a scene (blue cup, in front of, put down)
+  episode_sparse_share: 0.3     # the share of the training episodes written with the person's contacts and actions alone (a terse perception's scene), without their questions about relations
   # AGQA template -> a factor on its share of the train split's questions, in data/agqa and data/episodes
   # (the test splits keep AGQA's mix; a comment here, as `dvc exp run -S` rewrites an emptied map)
   train_template_boost: {}

@@ -9,7 +9,8 @@ edges a frame. Views of the same episodes, each frame keeping its time and the p
 - ``as written``: the file's episodes (its accuracy is ``test_episodes``' in ``metrics/eval.json``);
 - ``no support``: without the object -> object edges (*the cup on the table*);
 - ``contacts and actions``: only the person's contact relations and actions (*holding*, *take*);
-  the objects left without an edge dropped from the frame.
+  the objects left without an edge dropped from the frame (as the sample writes a share of its
+  training episodes, ``sample.episode_sparse_share``: :func:`dygenc.sample.episodes.contacts_and_actions`).
 
 No AGQA question reads an object -> object edge, so ``no support`` keeps every answer right. A
 question about relations (AGQA's ``obj-rel`` and ``rel-act`` families: *what were they looking at*,
@@ -33,33 +34,12 @@ from dygenc.evaluation.metrics import accuracy
 from dygenc.evaluation.passes import predictions
 from dygenc.io import write_json
 from dygenc.params import load_params
-from dygenc.sample.agqa import AG_SPATIAL, ATTENTION
-from dygenc.sample.episodes import PERCEIVED_RELATIONS
-
-RELATION_FAMILIES = {"obj-rel", "rel-act"}  # AGQA's reasoning categories that ask about relations
-# the spatial and attention relations in both wordings the sample writes (STAR's names, perception's words)
-NOT_CONTACT = {
-    name
-    for relation in ATTENTION + AG_SPATIAL + tuple(PERCEIVED_RELATIONS)
-    for name in (relation, relation.replace("_", " "), *PERCEIVED_RELATIONS.get(relation, ()))
-}
-
-
-def person_of(frame: dict) -> str:
-    """The id of the frame's node labelled *person*."""
-    return next(node["id"] for node in frame["nodes"] if node["label"] == "person")
+from dygenc.sample.episodes import about_relations, contacts_and_actions, person_id
 
 
 def without_support(frame: dict) -> dict:
-    person = person_of(frame)
-    return {**frame, "edges": [e for e in frame["edges"] if e["source"] == person]}
-
-
-def contacts_and_actions(frame: dict) -> dict:
-    person = person_of(frame)
-    edges = [e for e in frame["edges"] if e["source"] == person and e["label"] not in NOT_CONTACT]
-    kept = {person} | {e["target"] for e in edges}
-    return {**frame, "nodes": [n for n in frame["nodes"] if n["id"] in kept], "edges": edges}
+    """A written frame without its object -> object edges."""
+    return {**frame, "edges": [e for e in frame["edges"] if e["source"] == person_id(frame)]}
 
 
 VIEWS: dict[str, Callable[[dict], dict] | None] = {
@@ -68,11 +48,6 @@ VIEWS: dict[str, Callable[[dict], dict] | None] = {
     "contacts and actions": contacts_and_actions,
 }
 ANSWER_KEEPING = {"as written", "no support"}  # views whose every question keeps its answer
-
-
-def about_actions(record: dict) -> bool:
-    """A question about actions alone: none of its reasoning categories asks about a relation."""
-    return not set((record.get("categories") or {}).get("global", [])) & RELATION_FAMILIES
 
 
 def scores(records: list[dict]) -> dict[str, float | int]:
@@ -105,7 +80,7 @@ def main() -> None:
             frames = sum(len(e["frames"]) for e in shown)
             result[path][view] = {
                 "edges_per_frame": edges / frames,
-                "actions": scores([r for r in records if about_actions(r)]),
+                "actions": scores([r for r in records if not about_relations(r.get("categories") or {})]),
                 **({"all": scores(records)} if view in ANSWER_KEEPING else {}),
             }
             row = result[path][view]

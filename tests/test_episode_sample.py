@@ -159,3 +159,35 @@ def test_a_share_of_episodes_is_worded_as_perception_words_a_scene(tmp_path):
     assert not held_out & {w for a in (a for v in ATTRIBUTES.values() for a in v) for w in a.split()}
     with pytest.raises(ParamsError, match="sample.episode_perceived_share must be within"):
         load_params(PROJECT / "params.yaml", overrides={"sample.episode_perceived_share": 1.5})
+
+
+def test_a_share_of_training_episodes_holds_contacts_and_actions_alone(tmp_path, sample):
+    """Sparse episodes keep every frame and its time, the person's contact relations and actions
+    alone and the objects those reach; they ask no question about relations. The other training
+    episodes and the whole test split are the same, byte for byte, as a sample without them."""
+    out, written, records, _ = sample
+    sparse = write_episode_sample(tmp_path / "sparse", 5, {"train": 120, "test": 40}, 8, {"AAAAA"}, sparse_share=0.5)
+    assert (tmp_path / "sparse" / "test.jsonl").read_bytes() == (out / "test.jsonl").read_bytes()
+    assert sparse["test"] == written["test"] and sparse["train"] < written["train"]
+    whole = {e["episode_id"]: e for e in records["train"]}
+    changed = 0
+    for line in (tmp_path / "sparse" / "train.jsonl").open():
+        episode = json.loads(line)
+        dense = whole[episode["episode_id"]]
+        if episode == dense:
+            continue
+        changed += 1
+        assert [f["t"] for f in episode["frames"]] == [f["t"] for f in dense["frames"]]
+        for frame, full in zip(episode["frames"], dense["frames"]):
+            ids = {n["id"] for n in frame["nodes"]}
+            assert "p" in ids and all(e["source"] == "p" for e in frame["edges"])
+            assert ids == {"p"} | {e["target"] for e in frame["edges"]}
+            assert {e["label"] for e in frame["edges"]} <= CONTACT | set(VERBS)
+            kept = [e for e in full["edges"] if e["source"] == "p" and e["label"] in CONTACT | set(VERBS)]
+            assert frame["edges"] == kept
+        asked = {q["question_id"] for q in episode["qa"]}
+        assert asked < {q["question_id"] for q in dense["qa"]}
+        assert not any({"obj-rel", "rel-act"} & set(q["categories"]["global"]) for q in episode["qa"])
+    assert changed > 0
+    with pytest.raises(ParamsError, match="sample.episode_sparse_share must be within"):
+        load_params(PROJECT / "params.yaml", overrides={"sample.episode_sparse_share": -0.1})

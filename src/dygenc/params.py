@@ -44,6 +44,7 @@ class SampleParams:
     episode_test_questions: int
     episode_short_share: float
     episode_perceived_share: float
+    episode_sparse_share: float
     train_template_boost: dict[str, float]
 
 
@@ -285,7 +286,7 @@ class Params:
                 share = getattr(getattr(self, section), key)
                 if not 0.0 <= share <= 1.0:
                     raise ParamsError(f"{section}.{key} is a share of episodes within [0, 1], got {share}")
-        for key in ("episode_short_share", "episode_perceived_share"):
+        for key in ("episode_short_share", "episode_perceived_share", "episode_sparse_share"):
             if not 0.0 <= getattr(self.sample, key) <= 1.0:
                 raise ParamsError(f"sample.{key} must be within [0, 1], got {getattr(self.sample, key)}")
         if m.num_query_tokens < 1:

@@ -92,6 +92,8 @@ def main(args: argparse.Namespace, params: Params) -> None:
             out = args.dir / "episodes"
             shares = cfg.episode_short_share, cfg.episode_perceived_share
             per_video = cfg.agqa_questions_per_video
-            written_episodes = write_episode_sample(out, cfg.seed, episodes, per_video, taken, *shares, worlds, boosts)
+            written_episodes = write_episode_sample(
+                out, cfg.seed, episodes, per_video, taken, *shares, worlds, boosts, cfg.episode_sparse_share
+            )
             report(written_episodes, out)
     report(written, args.dir)

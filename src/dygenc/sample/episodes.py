@@ -16,6 +16,10 @@ written, as a robot's perception writes them and :mod:`dygenc.data.episodes` rea
   ``sg_grounding`` names (each answer is computed over the frames its question's words name), and
   an answer names objects by the episode's labels (*"taking a cup/glass/bottle"*).
 
+A share of the training episodes is written as a terse perception writes a scene
+(:func:`contacts_and_actions`): the person's contact relations and actions alone, without where the
+person is, what they look at and what rests on what; those episodes ask no question about relations.
+
 A share of the episodes is written as a perception model words a scene (:func:`perceived_wording`):
 objects by their short names, some with an attribute (*blue cup*, *box with a lid*, the world's
 ``ATTRIBUTES``), relations in plain words (*in front of*, *next to*, *on top of*) and actions as
@@ -40,6 +44,8 @@ from pathlib import Path
 from dygenc.data.agqa import parse_question
 from dygenc.io import atomic_dir
 from dygenc.sample.agqa import (
+    AG_SPATIAL,
+    ATTENTION,
     HOUSEHOLD_CLASSES,
     NOT_CONTACT,
     Classes,
@@ -64,6 +70,13 @@ PERCEIVED_RELATIONS = {
     "have_it_on_the_back": ("carrying on the back",),
 }
 ATTRIBUTE_SHARE = 0.6  # of a perceived episode's objects, those named with an attribute
+# where the person is, what they look at, what rests on what: in STAR's names and perception's words
+SCENE_RELATIONS = frozenset(
+    name
+    for relation in (*ATTENTION, *AG_SPATIAL, *PERCEIVED_RELATIONS)
+    for name in (relation, relation.replace("_", " "), *PERCEIVED_RELATIONS.get(relation, ()))
+)
+RELATION_FAMILIES = frozenset({"obj-rel", "rel-act"})  # AGQA's reasoning categories that ask about relations
 
 
 @dataclass(frozen=True)
@@ -140,6 +153,25 @@ def frames(video: Video, support: dict[str, tuple[str, str]], wording: Wording) 
     return out
 
 
+def person_id(frame: dict) -> str:
+    """The id of a written frame's node labelled *person*."""
+    return next(node["id"] for node in frame["nodes"] if node["label"] == "person")
+
+
+def contacts_and_actions(frame: dict) -> dict:
+    """A written frame as a terse perception writes it: the person's contact relations and actions
+    alone (*holding*, *take*), the objects left without an edge dropped; its time and the person kept."""
+    person = person_id(frame)
+    edges = [e for e in frame["edges"] if e["source"] == person and e["label"] not in SCENE_RELATIONS]
+    kept = {person} | {e["target"] for e in edges}
+    return {**frame, "nodes": [n for n in frame["nodes"] if n["id"] in kept], "edges": edges}
+
+
+def about_relations(categories: Mapping[str, Sequence[str]]) -> bool:
+    """Whether a question's reasoning categories ask about a relation (*what were they looking at*)."""
+    return bool(RELATION_FAMILIES & set(categories.get("global", ())))
+
+
 def question_item(question_id: str, record: dict, wording: random.Random, labels: Wording) -> dict:
     """One ``qa`` item from an AGQA question record: in trained wordings, its answer naming the
     episode's ``labels``, its categories as the AGQA reader makes them."""
@@ -163,12 +195,15 @@ def episodes(
     perceived_share: float,
     worlds: Sequence[Classes],
     boost: Mapping[str, float] | None = None,
+    sparse_share: float = 0.0,
 ):
     """The split's episode records, one per video of ``per_video`` questions (the last ones fewer),
     a ``short_share`` of them short (:func:`dygenc.sample.agqa.make_video`), a ``perceived_share``
     worded as perception words them (:func:`perceived_wording`, drawn from a stream of its own),
-    the videos drawn from ``worlds`` in turn; ``boost``: factors on AGQA templates' shares
-    (:func:`dygenc.sample.agqa.allocate`)."""
+    a ``sparse_share`` written with contacts and actions alone (:func:`contacts_and_actions`, a
+    stream of its own), their questions about relations left out (an episode left without a
+    question is not written), the videos drawn from ``worlds`` in turn; ``boost``: factors on AGQA
+    templates' shares (:func:`dygenc.sample.agqa.allocate`)."""
     video_ids = random.Random(f"{seed}/episodes/{split}/video-ids")
     written = 0
     videos = questioned_videos(
@@ -179,12 +214,18 @@ def episodes(
         perception = random.Random(f"{seed}/episodes/{split}/perceived/{index}")
         perceived = perception.random() < perceived_share
         labels = perceived_wording(video, perception) if perceived else WORLD_WORDING
+        sparse = random.Random(f"{seed}/episodes/{split}/sparse/{index}").random() < sparse_share
         qa = []
-        for record in records:
+        for record in records:  # numbered before any is left out: the other episodes keep their ids
             wording = random.Random(f"{seed}/episodes/{split}/wording/{written}")
             qa.append(question_item(f"episodes_{split}{written:07d}", record, wording, labels))
             written += 1
-        yield {"episode_id": video.video_id, "frames": frames(video, support, labels), "qa": qa}
+        written_frames = frames(video, support, labels)
+        if sparse:
+            qa = [q for q in qa if not about_relations(q["categories"])]
+            written_frames = [contacts_and_actions(f) for f in written_frames]
+        if qa:
+            yield {"episode_id": video.video_id, "frames": written_frames, "qa": qa}
 
 
 def write_episode_sample(
@@ -197,14 +238,16 @@ def write_episode_sample(
     perceived_share: float = 0.0,
     worlds: dict[str, Sequence[World]] | None = None,
     boosts: Mapping[str, Mapping[str, float]] | None = None,
+    sparse_share: float = 0.0,
 ) -> dict[str, int]:
     """Writes ``{split}.jsonl`` into ``out`` (replaced atomically) for ``split_sizes`` (``train`` /
     ``test``, or a split of ``worlds`` -> questions); ``taken``: video ids other datasets of the
     sample use, never drawn; a ``short_share`` of the episodes short, a ``perceived_share`` in
     perception's wording; ``worlds``: further splits, each drawn from worlds of its own in turn
     (the new rooms of ``test_novel_rooms``), not the household; ``boosts``: per split, factors on
-    AGQA templates' shares (:func:`dygenc.sample.agqa.allocate`). Returns the questions written per
-    split."""
+    AGQA templates' shares (:func:`dygenc.sample.agqa.allocate`); a ``sparse_share`` of the train
+    split's episodes with contacts and actions alone (the test splits are written whole). Returns
+    the questions written per split."""
     worlds = {} if worlds is None else worlds
     boosts = {} if boosts is None else boosts
     unknown = set(split_sizes) - set(SPLITS) - set(worlds)
@@ -220,7 +263,9 @@ def write_episode_sample(
             with open(tmp / f"{split}.jsonl", "w", encoding="utf-8") as handle:
                 written[split] = 0
                 split_worlds = classes.get(split, (HOUSEHOLD_CLASSES,))
-                for episode in episodes(split, n, per_video, seed, taken, *shares, split_worlds, boosts.get(split)):
+                sparse = sparse_share if split == "train" else 0.0
+                drawn = episodes(split, n, per_video, seed, taken, *shares, split_worlds, boosts.get(split), sparse)
+                for episode in drawn:
                     handle.write(json.dumps(episode) + "\n")
                     written[split] += len(episode["qa"])
     return written
