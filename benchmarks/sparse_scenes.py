@@ -20,6 +20,7 @@ and ``contacts and actions`` on those alone. Prints a table and writes it as JSO
 from the repository root after ``make demo``:
 
     .venv/bin/python benchmarks/sparse_scenes.py [--model artifacts/model] [--episodes data/episodes/test.jsonl ...]
+    .venv/bin/python benchmarks/sparse_scenes.py --episodes data/episodes/train.jsonl --in-split val --out ...
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from dygenc.answering import Answerer, AnswerSettings
+from dygenc.data.shards import QuestionStream
 from dygenc.evaluation.metrics import accuracy
 from dygenc.evaluation.passes import predictions
 from dygenc.io import write_json
@@ -62,13 +64,19 @@ def main() -> None:
     parser.add_argument("--params", default="params.yaml")
     parser.add_argument("--episodes", nargs="+", default=["data/episodes/test.jsonl"])
     parser.add_argument("--out", default="benchmarks/results/sparse_scenes.json")
+    parser.add_argument("--shards", default="artifacts/shards")
+    parser.add_argument(
+        "--in-split", help="only the episodes this prepared split holds (val: the training file's share)"
+    )
     args = parser.parse_args()
+    held = {s.episode_id for s in QuestionStream(f"{args.shards}/{args.in_split}")} if args.in_split else None
     params = load_params(args.params)
     answerer = Answerer(args.model, AnswerSettings.from_params(params))
     result: dict[str, dict] = {}
     for path in args.episodes:
         lines = Path(path).read_text(encoding="utf-8").splitlines()
         episodes = [json.loads(line) for line in lines if line.strip()]
+        episodes = [e for e in episodes if held is None or e["episode_id"] in held]
         result[path] = {}
         for view, rewrite in VIEWS.items():
             shown = [{**e, "frames": [rewrite(f) for f in e["frames"]]} if rewrite else e for e in episodes]
@@ -91,7 +99,7 @@ def main() -> None:
                 f"open {row['actions']['open']:.3f}, {row['actions']['n']} questions)",
                 flush=True,
             )
-    write_json(args.out, {"model": args.model, "episodes": args.episodes, "views": result})
+    write_json(args.out, {"model": args.model, "episodes": args.episodes, "in_split": args.in_split, "views": result})
     print(f"written to {args.out}")
 
 

@@ -89,8 +89,12 @@ def test_prepare_writes_split_shards_and_stats(pipeline):
     # data/episodes; test is STAR's alone
     assert stats["train"]["source"] == "train + agqa/train + episodes/train"
     assert stats["val"]["source"] == "val + agqa/train + episodes/train"
-    # STAR's train and val, AGQA's train, the episodes' train
-    assert stats["train"]["questions"] + stats["val"]["questions"] == 40 + 20 + 32 + 32
+    # STAR's train and val, AGQA's train, the episodes' train (the sparse episodes ask no question about
+    # relations: fewer than sample.episode_train_questions)
+    episode_lines = (pipeline / "data" / "episodes" / "train.jsonl").read_text().splitlines()
+    episode_questions = sum(len(json.loads(line)["qa"]) for line in episode_lines)
+    assert 0 < episode_questions < 32
+    assert stats["train"]["questions"] + stats["val"]["questions"] == 40 + 20 + 32 + episode_questions
     assert (
         stats["test"]["questions"] == 20
         and stats["test_agqa"]["questions"] == stats["test_episodes"]["questions"] == 16
