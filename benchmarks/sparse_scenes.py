@@ -41,7 +41,8 @@ from dygenc.sample.episodes import about_relations, contacts_and_actions, person
 
 def without_support(frame: dict) -> dict:
     """A written frame without its object -> object edges."""
-    return {**frame, "edges": [e for e in frame["edges"] if e["source"] == person_id(frame)]}
+    person = person_id(frame)
+    return {**frame, "edges": [e for e in frame["edges"] if e["source"] == person]}
 
 
 VIEWS: dict[str, Callable[[dict], dict] | None] = {
@@ -53,8 +54,9 @@ ANSWER_KEEPING = {"as written", "no support"}  # views whose every question keep
 
 
 def scores(records: list[dict]) -> dict[str, float | int]:
-    binary = [r for r in records if "binary" in (r.get("categories") or {}).get("ans_type", [])]
-    opened = [r for r in records if r not in binary]
+    is_binary = ["binary" in (r.get("categories") or {}).get("ans_type", []) for r in records]
+    binary = [r for r, b in zip(records, is_binary) if b]
+    opened = [r for r, b in zip(records, is_binary) if not b]
     return {"n": len(records), "accuracy": accuracy(records), "binary": accuracy(binary), "open": accuracy(opened)}
 
 

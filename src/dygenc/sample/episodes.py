@@ -70,10 +70,11 @@ PERCEIVED_RELATIONS = {
     "have_it_on_the_back": ("carrying on the back",),
 }
 ATTRIBUTE_SHARE = 0.6  # of a perceived episode's objects, those named with an attribute
-# where the person is, what they look at, what rests on what: in STAR's names and perception's words
+# where the person is and what they look at, in STAR's names and perception's words (what rests on
+# what is an object's edge, never the person's)
 SCENE_RELATIONS = frozenset(
     name
-    for relation in (*ATTENTION, *AG_SPATIAL, *PERCEIVED_RELATIONS)
+    for relation in (*ATTENTION, *AG_SPATIAL)
     for name in (relation, relation.replace("_", " "), *PERCEIVED_RELATIONS.get(relation, ()))
 )
 RELATION_FAMILIES = frozenset({"obj-rel", "rel-act"})  # AGQA's reasoning categories that ask about relations
