@@ -233,11 +233,13 @@ class SampleData:
 
         return list(itertools.islice(QuestionStream(f"{self.shards}/{split}"), n))
 
-    def batch(self, samples, config, prompts=None, layouts=("answer", "prompt"), max_graphs=256, **kwargs):
+    def batch(
+        self, samples, config, prompts=None, layouts=("answer", "prompt"), max_graphs=256, pack_answers=False, **kwargs
+    ):
         from dygenc.data.batch import Collator
         from dygenc.data.prompts import PromptLayouts
 
-        laid_out = PromptLayouts(prompts, layouts) if prompts else None
+        laid_out = PromptLayouts(prompts, layouts, pack_answers=pack_answers) if prompts else None
         return Collator(self.table, config, max_graphs, laid_out, **kwargs)(samples)
 
 

@@ -324,6 +324,35 @@ def test_only_graph_modules_lora_and_graph_tokens_receive_gradients(tiny_params,
     assert base and all(not p.requires_grad and p.grad is None for p in base)
 
 
+@pytest.mark.parametrize("share_prefix", [True, False])
+def test_packed_rows_give_the_logits_and_gradients_of_padded_rows(tiny_params, data, share_prefix):
+    model, prompts = model_for(tiny_params, data)
+    samples = data.questions("train", 6)
+    padded = data.batch(samples, model.config, prompts, layouts=("answer",)).answer_tokens
+    batch = data.batch(samples, model.config, prompts, layouts=("answer",), pack_answers=True)
+    packed = batch.answer_tokens
+    assert packed.input_ids.shape[0] < padded.input_ids.shape[0] == packed.rows  # several prompts a row
+    assert packed.targets.tolist() == padded.targets.tolist()
+    model.eval()
+    torch.manual_seed(0)
+    for name, p in model.llm.named_parameters():
+        if "lora_B" in name:
+            p.data.normal_(0, 0.02)
+    outputs = []
+    for tokens in (padded, packed):
+        model.zero_grad()
+        logits = model(batch, tokens, share_prefix=share_prefix)
+        torch.nn.functional.cross_entropy(logits, tokens.targets).backward()
+        outputs.append(
+            (logits.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+        )
+    (want, want_grads), (got, got_grads) = outputs
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
+    assert want_grads.keys() == got_grads.keys() and any(n.startswith("graph_path.") for n in want_grads)
+    for name, grad in want_grads.items():
+        torch.testing.assert_close(got_grads[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+
+
 def test_the_rows_shared_prefix_run_once_gives_the_logits_and_gradients_of_whole_rows(tiny_params, data):
     model, prompts = model_for(tiny_params, data)
     batch = small_batch(data, model, prompts)

@@ -95,6 +95,45 @@ def test_the_layouts_lay_out_each_use_of_the_same_prompts(prompts):
         PromptLayouts(prompts, ["subgraph"])
 
 
+def test_pack_rows_places_every_run_once_in_few_rows_of_little_padding():
+    from dygenc.data.prompts import pack_rows
+
+    lengths = [9, 3, 7, 7, 2, 5, 8, 4, 6, 1]
+    placed = pack_rows(lengths, width_factor=2.0)
+    rows = max(row for row, _ in placed) + 1
+    assert rows == 3  # 52 tokens in rows of at most twice the longest run (18)
+    for row in range(rows):
+        runs = sorted((start, start + n) for (r, start), n in zip(placed, lengths) if r == row)
+        assert runs[0][0] == 0 and all(a[1] == b[0] for a, b in zip(runs, runs[1:]))  # back to back
+    ends = [max(start + n for (r, start), n in zip(placed, lengths) if r == row) for row in range(rows)]
+    assert max(ends) - min(ends) <= max(lengths)
+    assert pack_rows([4]) == [(0, 0)] and pack_rows([3, 3], width_factor=1.0) == [(0, 0), (1, 0)]
+
+
+def test_a_packed_layout_holds_each_prompt_after_the_shared_prefix_at_its_own_positions(prompts):
+    from dygenc.data.prompts import PromptInput, PromptLayouts
+
+    questions = ["Which object was opened?", "What did they take?", "Did they open the door before sitting?"]
+    inputs = [PromptInput(q, a, [], [], soft_tokens=1) for q, a in zip(questions, ["box", "cup", "yes"])]
+    padded = PromptLayouts(prompts, ["answer"])(inputs)["answer_tokens"]
+    packed = PromptLayouts(prompts, ["answer"], pack_answers=True)(inputs)["answer_tokens"]
+    shared = packed.shared_prefix
+    assert shared == padded.shared_prefix and packed.input_ids.shape[0] < 3 and packed.rows == 3
+    for r in range(3):
+        row = padded.input_ids[r][padded.attention_mask[r].bool()]
+        where = packed.segments == r
+        (packed_row,) = where.any(1).nonzero()[:, 0].tolist()
+        assert packed.input_ids[packed_row, :shared].tolist() == row[:shared].tolist()
+        assert packed.input_ids[where].tolist() == row[shared:].tolist()
+        assert packed.positions[where].tolist() == list(range(shared, len(row)))
+    assert packed.targets.tolist() == padded.targets.tolist()
+    flat = packed.input_ids.flatten()
+    assert flat[packed.target_pos + 1].tolist() == packed.targets.tolist()  # position p predicts p + 1
+    assert set(flat[packed.soft_dst].tolist()) == set(padded.input_ids.flatten()[padded.soft_dst].tolist())
+    with pytest.raises(ValueError, match="no left padding"):
+        prompts.layout([], [], 1, left_pad=True, pack=True)
+
+
 def test_the_shared_prefix_stops_where_rows_differ_or_a_token_is_scored(prompts):
     from dygenc.data.prompts import PromptInput, PromptLayouts
 

@@ -15,6 +15,7 @@ pieces one by one gives the ids the whole text would.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,6 +24,8 @@ import torch
 from torch import Tensor
 
 GRAPH_START, GRAPH_END = "<graph>", "</graph>"
+# a packed row holds prompts up to this many times the longest one (wider: less padding, dearer attention)
+PACK_WIDTH_FACTOR = 3.0
 
 
 @dataclass
@@ -44,6 +47,11 @@ class TokenBatch:
     ``shared_prefix`` positions hold the same tokens in every row (the template and the text before
     the graph), none of them soft or scored: the LLM may run them once for all rows. Left padding
     comes after them, so that the prompts still end together.
+
+    A packed layout (``segments`` set) lays several prompts after the shared prefix of one row: each
+    attends to the prefix and to itself only (:func:`~dygenc.model.llm.packed_attention`) at the
+    positions it would have alone (``positions``), so that no row pads its short prompts to the
+    longest. ``rows`` counts the prompts either way.
     """
 
     input_ids: Tensor  # [R, T]
@@ -55,10 +63,12 @@ class TokenBatch:
     targets: Tensor  # [N] the scored token ids
     target_row: Tensor  # [N] the row of each scored token
     shared_prefix: int = 0
+    segments: Tensor | None = None  # [R', T] packed: the prompt each position holds (-1: prefix, padding)
+    positions: Tensor | None = None  # [R', T] packed: each position's index in its own prompt
 
     @property
     def rows(self) -> int:
-        return int(self.input_ids.shape[0])
+        return int(self.question_of.shape[0])
 
     def to(self, device) -> TokenBatch:
         moved = {name: value.to(device) for name, value in vars(self).items() if isinstance(value, Tensor)}
@@ -185,29 +195,48 @@ class PromptBuilder:
             texts.append(self.tokenizer.decode(row[:stop], skip_special_tokens=True).strip())
         return texts
 
-    def layout(self, prompts: list[EncodedPrompt], question_of: list[int], n_soft: int, left_pad: bool) -> TokenBatch:
-        """Pads R encoded prompts (each continued by its ``answer_ids``, which become the targets) into
-        one :class:`TokenBatch`. Left padding puts every prompt's end at the last position, as
-        generation needs; right padding keeps the answer positions of teacher forcing simple. Either
-        way the rows' common prefix (``shared_prefix``) stays at the start, left padding after it."""
+    def layout(
+        self, prompts: list[EncodedPrompt], question_of: list[int], n_soft: int, left_pad: bool, pack: bool = False
+    ) -> TokenBatch:
+        """Lays R encoded prompts (each continued by its ``answer_ids``, which become the targets) out
+        in one :class:`TokenBatch`, the rows' common prefix (``shared_prefix``) at the start of every
+        row. Left padding puts every prompt's end at the last position, as generation needs; right
+        padding keeps the answer positions of teacher forcing simple; ``pack`` puts several prompts
+        after the prefix of one row (:func:`pack_rows`), for teacher forcing."""
+        if pack and left_pad:
+            raise ValueError("a packed layout has no left padding: each prompt ends where the next begins")
         sequences = [p.input_ids + p.answer_ids for p in prompts]
-        width = max(len(s) for s in sequences)
         shared = _shared_prefix(prompts)
-        ids = torch.full((len(prompts), width), self.pad_id, dtype=torch.long)
-        mask = torch.zeros((len(prompts), width), dtype=torch.long)
+        tails = [len(s) - shared for s in sequences]
+        if pack:
+            placed = pack_rows(tails)
+            width = shared + max(start + tail for (_, start), tail in zip(placed, tails))
+            n_rows = max(row for row, _ in placed) + 1
+        else:
+            width = shared + max(tails)
+            placed = [(r, width - shared - tail if left_pad else 0) for r, tail in enumerate(tails)]
+            n_rows = len(prompts)
+        ids = torch.full((n_rows, width), self.pad_id, dtype=torch.long)
+        mask = torch.zeros((n_rows, width), dtype=torch.long)
         ids[:, :shared] = torch.tensor(sequences[0][:shared], dtype=torch.long)
         mask[:, :shared] = 1
+        segments = torch.full((n_rows, width), -1, dtype=torch.long) if pack else None
+        positions = torch.arange(width).repeat(n_rows, 1) if pack else None
         soft_dst, soft_src, target_pos, targets, target_row = [], [], [], [], []
-        for r, (prompt, sequence) in enumerate(zip(prompts, sequences)):
-            offset = width - len(sequence) if left_pad else 0
-            ids[r, offset + shared : offset + len(sequence)] = torch.tensor(sequence[shared:])
-            mask[r, offset + shared : offset + len(sequence)] = 1
+        for r, (prompt, sequence, (row, offset)) in enumerate(zip(prompts, sequences, placed)):
+            # index i >= shared of the sequence sits at column offset + i of row `row`
+            end = offset + len(sequence)
+            ids[row, offset + shared : end] = torch.tensor(sequence[shared:])
+            mask[row, offset + shared : end] = 1
+            if pack:
+                segments[row, offset + shared : end] = r
+                positions[row, offset + shared : end] = torch.arange(shared, len(sequence))
             for slot, position in enumerate(prompt.soft_slots):
-                soft_dst.append(r * width + offset + position)
+                soft_dst.append(row * width + offset + position)
                 soft_src.append(question_of[r] * n_soft + slot)
             first_answer = offset + len(prompt.input_ids)
             for i, token in enumerate(prompt.answer_ids):
-                target_pos.append(r * width + first_answer + i - 1)  # position p predicts token p + 1
+                target_pos.append(row * width + first_answer + i - 1)  # position p predicts token p + 1
                 targets.append(token)
                 target_row.append(r)
 
@@ -224,7 +253,24 @@ class PromptBuilder:
             longs(targets),
             longs(target_row),
             shared,
+            segments,
+            positions,
         )
+
+
+def pack_rows(lengths: list[int], width_factor: float = PACK_WIDTH_FACTOR) -> list[tuple[int, int]]:
+    """Where each of R token runs of ``lengths`` goes in a packed layout: (row, start). The rows are
+    as few as hold the runs at ``width_factor`` times the longest run each, filled longest run first
+    into the emptiest row, so that they end close together (little padding) and attention, which
+    grows with a row's width, stays cheap."""
+    n_rows = max(1, min(len(lengths), math.ceil(sum(lengths) / (width_factor * max(lengths)))))
+    fill = [0] * n_rows
+    placed: list[tuple[int, int]] = [(0, 0)] * len(lengths)
+    for r in sorted(range(len(lengths)), key=lambda r: -lengths[r]):
+        row = min(range(n_rows), key=fill.__getitem__)
+        placed[r] = (row, fill[row])
+        fill[row] += lengths[r]
+    return placed
 
 
 def _shared_prefix(prompts: list[EncodedPrompt]) -> int:
@@ -255,11 +301,18 @@ class PromptLayouts:
     """The token layouts of a batch's prompts, each as a use needs it: ``answer`` (prompt + answer,
     teacher forcing), ``prompt`` (left-padded, generation), ``choices`` (each choice after its
     prompt, multiple-choice scoring) and ``drafts`` (what each answer may copy and the
-    ``draft_phrases`` the trained model's answers put before a label: decoding drafts)."""
+    ``draft_phrases`` the trained model's answers put before a label: decoding drafts).
+    ``pack_answers`` packs the ``answer`` layout (an LLM whose attention takes custom masks)."""
 
     KINDS = ("answer", "prompt", "choices", "drafts")
 
-    def __init__(self, prompts: PromptBuilder, kinds: Sequence[str], draft_phrases: Sequence[str] = ()) -> None:
+    def __init__(
+        self,
+        prompts: PromptBuilder,
+        kinds: Sequence[str],
+        draft_phrases: Sequence[str] = (),
+        pack_answers: bool = False,
+    ) -> None:
         unknown = set(kinds) - set(self.KINDS)
         if unknown:
             raise ValueError(f"unknown layouts {sorted(unknown)}; choose from {self.KINDS}")
@@ -268,6 +321,7 @@ class PromptLayouts:
         self.prompts = prompts
         self.kinds = tuple(kinds)
         self.draft_phrases = list(draft_phrases)
+        self.pack_answers = pack_answers
 
     @classmethod
     def answering(
@@ -283,7 +337,7 @@ class PromptLayouts:
         out: dict[str, Any] = {}
         if "answer" in self.kinds:
             encoded = [p.encode(i.question, i.soft_tokens, i.graph_text, i.answer or "") for i in inputs]
-            out["answer_tokens"] = p.layout(encoded, everyone, n_soft, left_pad=False)
+            out["answer_tokens"] = p.layout(encoded, everyone, n_soft, left_pad=False, pack=self.pack_answers)
         if "prompt" in self.kinds:
             encoded = [p.encode(i.question, i.soft_tokens, i.graph_text) for i in inputs]
             out["prompt_tokens"] = p.layout(encoded, everyone, n_soft, left_pad=True)

@@ -32,6 +32,7 @@ from dygenc.model.llm import (
     Prefix,
     continuation_logprobs,
     greedy_decode,
+    packed_attention,
     shared_prefix_cache,
     text_to_embedding_map,
 )
@@ -219,12 +220,18 @@ class DyGEnc(nn.Module):
         rows' common prefix (``tokens.shared_prefix``) once and the rest of every row after it."""
         embeds = self.input_embeddings(tokens, self.soft_tokens(batch) if soft is None else soft)
         cache, shared = shared_prefix_cache(self._base, embeds, tokens.shared_prefix if share_prefix else 0)
+        packed = tokens.segments is not None
         hidden = self._base.get_decoder()(
             inputs_embeds=embeds[:, shared:],
-            attention_mask=tokens.attention_mask,
+            attention_mask=(
+                packed_attention(self._base, tokens.segments, tokens.shared_prefix, shared)
+                if packed
+                else tokens.attention_mask
+            ),
+            position_ids=tokens.positions[:, shared:] if packed else None,
             cache=cache if shared else None,
             use_cache=bool(shared),
-        ).last_hidden_state  # [R, T - shared, d]
+        ).last_hidden_state  # [rows, T - shared, d]
         # flat position row * T + p of the whole rows is row * (T - shared) + p - shared here
         scored = tokens.target_pos - (tokens.target_pos // tokens.input_ids.shape[1] + 1) * shared
         return self._base.get_output_embeddings()(hidden.flatten(0, 1)[scored])

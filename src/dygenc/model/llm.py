@@ -257,7 +257,7 @@ def prefill(
     full = bool(mask.all())
     rows, length = mask.shape
     cache, shared = shared_prefix_cache(llm, embeds, shared)
-    if not drafts or not _trees_supported(llm) or _share(rows) == 0:
+    if not drafts or not takes_custom_masks(llm) or _share(rows) == 0:
         hidden = llm.get_decoder()(
             inputs_embeds=embeds[:, shared:],
             attention_mask=None if full else mask,
@@ -377,8 +377,9 @@ def _share(rows: int) -> int:
     return max(0, DRAFT_TOKENS // rows - 1)
 
 
-def _trees_supported(llm: nn.Module) -> bool:
-    """Draft tries need a custom 4-D attention mask: eager and SDPA attention take one."""
+def takes_custom_masks(llm: nn.Module) -> bool:
+    """Whether the LLM's attention takes a custom 4-D mask (eager and SDPA do), as draft tries and
+    packed rows need."""
     return llm.config._attn_implementation in ("eager", "sdpa")
 
 
@@ -428,6 +429,19 @@ def _tree_mask(parents: list[list[int]], fed: Tensor, history: Tensor | None = N
     return tree[:, None]
 
 
+def packed_attention(llm: nn.Module, segments: Tensor, prefix: int, cached: int) -> Tensor:
+    """The attention mask of packed rows (see :class:`~dygenc.data.prompts.TokenBatch`): each
+    position attends causally to the rows' ``prefix`` columns and to its own prompt's positions
+    (``segments`` [R', T], -1: prefix and padding, which see only the prefix and themselves); the
+    queries start after the ``cached`` columns a cache holds. -> [R', 1, T - cached, T]"""
+    width = segments.shape[1]
+    column = torch.arange(width, device=segments.device)
+    causal = column[None, :] <= column[:, None]  # [T, T]
+    own = (segments[:, :, None] == segments[:, None, :]) & (segments[:, :, None] >= 0)  # [R', T, T]
+    allowed = causal & (own | (column < prefix)) | torch.eye(width, dtype=torch.bool, device=segments.device)
+    return _attention_mask(llm, allowed[:, None, cached:])
+
+
 def _attention_mask(llm: nn.Module, allowed: Tensor) -> Tensor:
     """A boolean [B, 1, Q, K] mask in the form the attention reads: SDPA takes it as it is, eager
     attention adds it to the scores (0 or the most negative float)."""
@@ -465,7 +479,7 @@ def greedy_decode(
     cache, mask = prefix.cache, prefix.mask
     rows, device = prefix.logits.shape[0], prefix.logits.device
     stop = set(stop_ids)
-    trees = drafts is not None and _trees_supported(llm) and _share(rows) > 0
+    trees = drafts is not None and takes_custom_masks(llm) and _share(rows) > 0
     masked = not prefix.full  # no padding and no trie yet: no mask at all, as generate
     position = prefix.position[:, 0].tolist()  # of each row's last token in the cache
     out: list[list[int]] = [[] for _ in range(rows)]

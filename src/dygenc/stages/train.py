@@ -18,7 +18,7 @@ from dygenc.data.shards import shard_info, train_split, training_vocabulary
 from dygenc.fitting import fit_resumable
 from dygenc.io import write_json
 from dygenc.model.checkpoint import build_model, save_model, start_from_alignment
-from dygenc.model.llm import enable_gradient_checkpointing
+from dygenc.model.llm import enable_gradient_checkpointing, takes_custom_masks
 from dygenc.params import Params
 from dygenc.precision import resolve_precision
 from dygenc.training import DyGEncModule
@@ -68,6 +68,7 @@ def run(
     if runtime.gradient_checkpointing:
         enable_gradient_checkpointing(model.llm)
     prompts = PromptBuilder(tokenizer, params.model.system_prompt)
+    pack = takes_custom_masks(model.llm)  # the loss's prompts packed into rows, no padding to the longest
     stage1 = start_from_alignment(model, align, table, prompts, train_split(shards)) if align else {"enabled": False}
     vocabulary = training_vocabulary(shards)  # one pass over the training split: the renamer's relations, the config
     rename = label_renamer(
@@ -86,11 +87,13 @@ def run(
             table,
             params.model,
             runtime.max_graphs,
-            PromptLayouts(prompts, ["answer"]),
+            PromptLayouts(prompts, ["answer"], pack_answers=pack),
             flip_pe_signs=t.flip_pe_signs,
             rename=rename,
         ),
-        val_collate=Collator(table, params.model, runtime.max_graphs, PromptLayouts(prompts, ["answer", "prompt"])),
+        val_collate=Collator(
+            table, params.model, runtime.max_graphs, PromptLayouts(prompts, ["answer", "prompt"], pack_answers=pack)
+        ),
         shuffle_buffer=t.shuffle_buffer,
         episode_batches=t.episode_batches,
         seed=t.seed,
