@@ -4,17 +4,20 @@ and against a naive step, and both training stages with and without batches of w
 The settings run on batches of 32 questions of the embedded sample (SmolLM2-135M + LoRA):
 
 - ``dygenc``: the project's stage-2 step on batches of whole episodes (``train.episode_batches``):
-  each distinct graph encoded once for all questions of its episode, k soft tokens, bf16 autocast with
-  the frozen LLM stored in bf16, eager attention on the CPU, logits only at answer positions;
+  each distinct graph encoded once for all questions of its episode, k soft tokens, the stage's
+  precision (``runtime.precision``: bf16 autocast with the frozen LLM stored in bf16 where the CPU
+  has AVX-512 BF16, else float32), eager attention on the CPU, the prompts packed several to a row,
+  logits only at answer positions;
 - ``dygenc_per_question``: the same step on questions shuffled across episodes (few share a graph);
 - ``dygenc_whole_rows``: the same step with every row run whole through the LLM, instead of the
   rows' common prefix (the chat template and the text before the graph) once for all of them;
+- ``dygenc_padded_rows``: the same step with each prompt in its own row, padded to the longest;
 - ``align`` / ``align_per_question``: the stage-1 step (the graph path alone, InfoNCE) on the same two
   kinds of batches;
 - ``full_text``: the stage-2 step for the full-text fine-tuning baseline (graphs textualized in the
   prompt), to show what the soft tokens save; micro-batches of 4 accumulated into the batch of 32;
-- ``naive``: DyGEnc's inputs through the textbook step: float32, SDPA attention, and the LLM's own
-  loss over full-vocabulary logits at every position.
+- ``naive``: DyGEnc's inputs through the textbook step: float32, SDPA attention, padded rows, and the
+  LLM's own loss over full-vocabulary logits at every position.
 
 Each setting runs in its own process, so that the peak resident memory (ru_maxrss) is its own.
 The figures are printed and written as JSON to ``--out``.
@@ -38,7 +41,16 @@ import tempfile
 import time
 from pathlib import Path
 
-SETTINGS = ("dygenc", "dygenc_per_question", "dygenc_whole_rows", "align", "align_per_question", "full_text", "naive")
+SETTINGS = (
+    "dygenc",
+    "dygenc_per_question",
+    "dygenc_whole_rows",
+    "dygenc_padded_rows",
+    "align",
+    "align_per_question",
+    "full_text",
+    "naive",
+)
 BATCH = 32
 
 
@@ -81,7 +93,9 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
     from dygenc.data.shards import QuestionStream, shard_info
     from dygenc.model.checkpoint import build_model
     from dygenc.model.dygenc import GraphPath
+    from dygenc.model.llm import takes_custom_masks
     from dygenc.params import load_params
+    from dygenc.precision import resolve_precision
     from dygenc.training import GraphAlignmentModule
 
     params = load_params("params.yaml")
@@ -106,7 +120,9 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
             attn_implementation="sdpa" if setting == "naive" else "auto",
         )
         prompts = PromptBuilder(tokenizer, cfg.system_prompt)
-        collate = Collator(table, cfg, params.runtime.max_graphs, PromptLayouts(prompts, ["answer"]))
+        pack = takes_custom_masks(model.llm) and setting not in ("dygenc_padded_rows", "naive")  # as the stage
+        layouts = PromptLayouts(prompts, ["answer"], pack_answers=pack)
+        collate = Collator(table, cfg, params.runtime.max_graphs, layouts)
     model.train()
     # the training order: shuffled whole episodes, or questions shuffled across episodes
     by_episode = not setting.endswith("per_question")
@@ -136,9 +152,11 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
         autocast, loss_fn = torch.autocast("cpu", enabled=False), align_loss
     elif setting == "naive":
         autocast, loss_fn = torch.autocast("cpu", enabled=False), naive_loss
-    else:
+    elif resolve_precision(params.runtime.precision) == "bf16-mixed":  # as the stage
         model.cast_frozen(torch.bfloat16)
         autocast, loss_fn = torch.autocast("cpu", dtype=torch.bfloat16), project_loss
+    else:
+        autocast, loss_fn = torch.autocast("cpu", enabled=False), project_loss
 
     def step(group) -> None:  # the collation is part of the step: prompts are built there
         micro_batches = batches(group, collate, micro)
@@ -151,7 +169,9 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
 
     step(groups[0])  # warm-up: allocations, kernels
     timed = [b for g in groups[1:] for b in batches(g, collate, micro)]
+    # the tokens a sample feeds the LLM, and the positions its rows take (padding included)
     tokens = [int(b.answer_tokens.attention_mask.sum()) / b.size for b in timed if b.answer_tokens is not None]
+    positions = [b.answer_tokens.input_ids.numel() / b.size for b in timed if b.answer_tokens is not None]
     graphs = [(b.graphs.num_graphs, int((b.graphs.sequence >= 0).sum())) for b in timed if b.graphs is not None]
     start = time.perf_counter()
     for group in groups[1:]:
@@ -163,6 +183,8 @@ def worker(setting: str, shards: str, embeddings: str, steps: int) -> dict:
         "samples_per_s": BATCH * steps / seconds,
         "seconds_per_step": seconds / steps,
         "tokens_per_sample": sum(tokens) / len(tokens) if tokens else None,
+        "positions_per_sample": sum(positions) / len(positions) if positions else None,
+        "precision": "32-true" if stage1 or setting == "naive" else resolve_precision(params.runtime.precision),
         # graphs encoded per batch, and the key frames its questions read (what per-question encoding costs)
         "graphs_encoded_per_batch": sum(g for g, _ in graphs) / len(graphs) if graphs else None,
         "question_graphs_per_batch": sum(q for _, q in graphs) / len(graphs) if graphs else None,
@@ -215,14 +237,17 @@ def main() -> None:
         "dygenc_over_full_text": ("dygenc", "full_text"),
         "episode_batches_stage2": ("dygenc", "dygenc_per_question"),
         "shared_prefix": ("dygenc", "dygenc_whole_rows"),
+        "packed_rows": ("dygenc", "dygenc_padded_rows"),
         "episode_batches_stage1": ("align", "align_per_question"),
     }
     for name, (one, other) in ratios.items():
         if one in results and other in results:
             report[name] = results[one]["samples_per_s"] / results[other]["samples_per_s"]
-    print(f"{'setting':<20} {'samples/s':>10} {'s/step':>8} {'tokens':>8} {'graphs/batch':>13} {'peak MiB':>9}")
+    print(
+        f"{'setting':<20} {'samples/s':>10} {'s/step':>8} {'tokens/positions':>17} {'graphs/batch':>13} {'peak MiB':>9}"
+    )
     for r in results.values():
-        tokens = f"{r['tokens_per_sample']:.1f}" if r["tokens_per_sample"] else "-"
+        tokens = f"{r['tokens_per_sample']:.1f}/{r['positions_per_sample']:.1f}" if r["tokens_per_sample"] else "-"
         graphs = (
             f"{r['graphs_encoded_per_batch']:.0f}/{r['question_graphs_per_batch']:.0f}"
             if r["graphs_encoded_per_batch"]
@@ -230,7 +255,7 @@ def main() -> None:
         )
         print(
             f"{r['setting']:<20} {r['samples_per_s']:>10.2f} {r['seconds_per_step']:>8.2f} "
-            f"{tokens:>8} {graphs:>13} {r['peak_rss_mib']:>9.0f}"
+            f"{tokens:>17} {graphs:>13} {r['peak_rss_mib']:>9.0f}"
         )
     for name in ratios:
         if name in report:
