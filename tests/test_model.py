@@ -690,9 +690,16 @@ def test_a_copy_prior_decodes_the_same_on_both_paths_and_turns_a_label_into_the_
     assert torch.equal(fast.generate(drafted, 8, stops, prompts.pad_id, copy=prior), want)
 
 
+@pytest.mark.parametrize("packed", [True, False], ids=["a row per prompt", "a row per choice"])
 @pytest.mark.parametrize("attention", ["eager", "sdpa"])
-def test_choice_scores_from_the_prompt_cache_equal_a_forward_of_prompt_and_choice(data, tmp_path, attention):
+def test_choice_scores_from_the_prompt_cache_equal_a_forward_of_prompt_and_choice(
+    data, tmp_path, attention, packed, monkeypatch
+):
     from dygenc.data.prompts import EncodedPrompt
+    from dygenc.model import llm
+
+    if not packed:  # as an attention that takes no custom mask (flash attention) scores them
+        monkeypatch.setattr(llm, "takes_custom_masks", lambda model: False)
 
     params = project_params(**TINY_MODEL, **{"model.llm": str(save_tiny_llm(tmp_path / "llm", 0.5))})
     model, prompts = model_for(params, data)

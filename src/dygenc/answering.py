@@ -29,7 +29,7 @@ from dygenc.errors import DataError, ParamsError
 from dygenc.grounding import ActionMatch, Grounder, LabelAttention, Match, named_label, node_attention_shares
 from dygenc.model.checkpoint import load_model
 from dygenc.model.dygenc import DyGEnc
-from dygenc.model.llm import CopyPrior, Prefix
+from dygenc.model.llm import CopyPrior, Prefix, verifies_drafts
 from dygenc.params import GroundingParams, Params, RetrievalParams, TranslationParams, build_section
 from dygenc.precision import inference_autocast
 from dygenc.retrieval import retrieve
@@ -143,17 +143,19 @@ class Answerer:
         choices (:func:`choice_scores`); ``explain`` adds the frames the Q-Former attended most."""
         asked, translations = self.translator(samples)
         table = table_of(batch_texts(asked), self.embedder, table)
-        layouts = PromptLayouts.answering(
-            self.prompts,
-            self.draft_phrases or (),
-            choices=choice_pointer_weight is not None,
-            drafts=self.draft_phrases is not None,
-        )
-        collate = Collator(table, self.model.config, self.settings.max_graphs, layouts)
+        choices = choice_pointer_weight is not None
+
+        def collator(drafts: bool) -> Collator:
+            layouts = PromptLayouts.answering(self.prompts, self.draft_phrases or (), choices, drafts)
+            return Collator(table, self.model.config, self.settings.max_graphs, layouts)
+
+        # drafts are spelled out only for a batch small enough that decoding verifies them
+        drafted, plain = collator(self.draft_phrases is not None), collator(False)
         out: list[Answer] = []
         for start in range(0, len(asked), batch_size):
             part = list(asked[start : start + batch_size])
             told = translations[start : start + batch_size]
+            collate = drafted if verifies_drafts(self.model.llm, len(part)) else plain
             out += self._answer_batch(collate(part), part, told, choice_pointer_weight, explain)
         return out
 

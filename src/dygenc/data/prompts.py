@@ -225,12 +225,12 @@ class PromptBuilder:
         soft_dst, soft_src, target_pos, targets, target_row = [], [], [], [], []
         for r, (prompt, sequence, (row, offset)) in enumerate(zip(prompts, sequences, placed)):
             # index i >= shared of the sequence sits at column offset + i of row `row`
-            end = offset + len(sequence)
-            ids[row, offset + shared : end] = torch.tensor(sequence[shared:])
-            mask[row, offset + shared : end] = 1
+            columns = slice(offset + shared, offset + len(sequence))
+            ids[row, columns] = torch.tensor(sequence[shared:])
+            mask[row, columns] = 1
             if pack:
-                segments[row, offset + shared : end] = r
-                positions[row, offset + shared : end] = torch.arange(shared, len(sequence))
+                segments[row, columns] = r
+                positions[row, columns] = torch.arange(shared, len(sequence))
             for slot, position in enumerate(prompt.soft_slots):
                 soft_dst.append(row * width + offset + position)
                 soft_src.append(question_of[r] * n_soft + slot)

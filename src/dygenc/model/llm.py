@@ -257,7 +257,7 @@ def prefill(
     full = bool(mask.all())
     rows, length = mask.shape
     cache, shared = shared_prefix_cache(llm, embeds, shared)
-    if not drafts or not takes_custom_masks(llm) or _share(rows) == 0:
+    if not drafts or not verifies_drafts(llm, rows):
         hidden = llm.get_decoder()(
             inputs_embeds=embeds[:, shared:],
             attention_mask=None if full else mask,
@@ -270,7 +270,7 @@ def prefill(
         logits = llm.get_output_embeddings()(hidden[:, -1])
         return Prefix(logits, cache, mask, position[:, -1:], full)
 
-    tries = [draft_tree([], candidates, DRAFT_TOKENS, _share(rows)) for candidates in drafts]
+    tries = [draft_tree([], candidates, DRAFT_TOKENS, draft_share(rows)) for candidates in drafts]
     # the prompt is a chain of tokens (each continues the one before); the trie hangs off its last
     parents = [list(range(-1, length - 1)) + [length + p if p >= 0 else length - 1 for p in t.parents] for t in tries]
     ids, fed = _padded([trie.tokens for trie in tries], pad=0, device=mask.device)
@@ -372,9 +372,15 @@ def _verify(trie: DraftTrie, first: int, greedy: list[int], node_mask: Tensor) -
     return len(path), tokens
 
 
-def _share(rows: int) -> int:
+def draft_share(rows: int) -> int:
     """Trie nodes each of ``rows`` rows may feed in one forward (beside its last token)."""
     return max(0, DRAFT_TOKENS // rows - 1)
+
+
+def verifies_drafts(llm: nn.Module, rows: int) -> bool:
+    """Whether decoding ``rows`` rows at once verifies drafts: its attention takes the tries' masks
+    and each row has room for trie nodes (none beyond ``DRAFT_TOKENS`` rows)."""
+    return takes_custom_masks(llm) and draft_share(rows) > 0
 
 
 def takes_custom_masks(llm: nn.Module) -> bool:
@@ -429,17 +435,24 @@ def _tree_mask(parents: list[list[int]], fed: Tensor, history: Tensor | None = N
     return tree[:, None]
 
 
+def _segment_attention(segments: Tensor) -> Tensor:
+    """[R, T] segment of each position (-1: none) -> [R, T, T] True where a position attends among
+    its row's: its own segment's positions up to itself, and always itself."""
+    width = segments.shape[1]
+    column = torch.arange(width, device=segments.device)
+    causal = column[None, :] <= column[:, None]  # [T, T]
+    own = (segments[:, :, None] == segments[:, None, :]) & (segments[:, :, None] >= 0)  # [R, T, T]
+    return causal & own | torch.eye(width, dtype=torch.bool, device=segments.device)
+
+
 def packed_attention(llm: nn.Module, segments: Tensor, prefix: int, cached: int) -> Tensor:
     """The attention mask of packed rows (see :class:`~dygenc.data.prompts.TokenBatch`): each
     position attends causally to the rows' ``prefix`` columns and to its own prompt's positions
     (``segments`` [R', T], -1: prefix and padding, which see only the prefix and themselves); the
     queries start after the ``cached`` columns a cache holds. -> [R', 1, T - cached, T]"""
-    width = segments.shape[1]
-    column = torch.arange(width, device=segments.device)
-    causal = column[None, :] <= column[:, None]  # [T, T]
-    own = (segments[:, :, None] == segments[:, None, :]) & (segments[:, :, None] >= 0)  # [R', T, T]
-    allowed = causal & (own | (column < prefix)) | torch.eye(width, dtype=torch.bool, device=segments.device)
-    return _attention_mask(llm, allowed[:, None, cached:])
+    column = torch.arange(segments.shape[1], device=segments.device)
+    on_prefix = (column[None, :] < prefix) & (column[None, :] <= column[:, None])  # [T, T]
+    return _attention_mask(llm, (_segment_attention(segments) | on_prefix)[:, None, cached:])
 
 
 def _attention_mask(llm: nn.Module, allowed: Tensor) -> Tensor:
@@ -479,7 +492,7 @@ def greedy_decode(
     cache, mask = prefix.cache, prefix.mask
     rows, device = prefix.logits.shape[0], prefix.logits.device
     stop = set(stop_ids)
-    trees = drafts is not None and takes_custom_masks(llm) and _share(rows) > 0
+    trees = drafts is not None and verifies_drafts(llm, rows)
     masked = not prefix.full  # no padding and no trie yet: no mask at all, as generate
     position = prefix.position[:, 0].tolist()  # of each row's last token in the cache
     out: list[list[int]] = [[] for _ in range(rows)]
@@ -499,7 +512,7 @@ def greedy_decode(
             break
         # each row feeds its last token (the root) and its trie, whose node i is fed token i + 1; a
         # finished row goes on with pad_id (ignored), as generate's rows do
-        share = _share(rows)  # finished rows are fed too: the width counts for every row
+        share = draft_share(rows)  # finished rows are fed too: the width counts for every row
         tries: list[DraftTrie] = []
         for row in range(rows):
             limit = max_new_tokens - len(out[row]) - 1
@@ -536,7 +549,9 @@ def greedy_decode(
 def continuation_logprobs(llm: nn.Module, prefix: Prefix, continuations: Continuations) -> Tensor:
     """Log-probabilities of R continuations of the prefix's prompts (each answer choice after its
     question), reading the prompts from the cache instead of encoding them once per continuation.
-    The cache is copied, never extended.
+    Where the attention takes a custom mask, a prompt's continuations share one row, one after
+    another, each attending to the prompt and to itself (no padding to the longest); otherwise each
+    has a row of its own. The cache is copied, never extended.
 
     -> [R, C] the log-probability of each continuation token given its prompt and the tokens
     before it (0 at padding).
@@ -547,20 +562,64 @@ def continuation_logprobs(llm: nn.Module, prefix: Prefix, continuations: Continu
         raise ValueError(
             "a prefix whose prompts were drafted (prefill with drafts) holds draft entries: score choices from a plain prefill"
         )
-    tokens, mask, owner = continuations.input_ids, continuations.attention_mask, continuations.question_of
+    tokens, owner = continuations.input_ids, continuations.question_of
+    lengths = continuations.attention_mask.sum(1).tolist()
+    packed = takes_custom_masks(llm)
+    placed, prompt_of, width = _continuation_rows(owner.tolist(), lengths, packed)
+    ids = tokens.new_zeros(len(prompt_of), width)
+    segment = torch.full_like(ids, -1)
+    offset = torch.zeros_like(ids)
+    later_rows, later_tokens, predecessors = [], [], []  # token j >= 1 is predicted by position j - 1
+    for r, ((row, start), length) in enumerate(zip(placed, lengths)):
+        ids[row, start : start + length] = tokens[r, :length]
+        segment[row, start : start + length] = r
+        offset[row, start : start + length] = torch.arange(length)
+        later_rows += [r] * (length - 1)
+        later_tokens += range(1, length)
+        predecessors += range(row * width + start, row * width + start + length - 1)
+    rows = torch.tensor(prompt_of, device=tokens.device)
     cache = DynamicCache(config=llm.config)
     for index, layer in enumerate(prefix.cache.layers):
-        cache.update(layer.keys.index_select(0, owner), layer.values.index_select(0, owner), index)
-    positions = prefix.position[owner] + 1 + torch.arange(tokens.shape[1], device=tokens.device)
-    full_mask = torch.cat([prefix.mask[owner], mask.long()], dim=1)
+        cache.update(layer.keys.index_select(0, rows), layer.values.index_select(0, rows), index)
+    history = prefix.mask[rows]  # [rows, K]
+    if packed:
+        seen = history.bool()[:, None, :].expand(len(prompt_of), width, history.shape[1])
+        attention = _attention_mask(llm, torch.cat([seen, _segment_attention(segment)], dim=2)[:, None])
+    else:
+        attention = torch.cat([history, (segment >= 0).long()], dim=1)
     hidden = llm.get_decoder()(
-        input_ids=tokens, attention_mask=full_mask, position_ids=positions, cache=cache, use_cache=True
-    ).last_hidden_state  # [R, C, d]
-    # token 0 is predicted by the prompt's last position, token j by continuation position j - 1
-    first = F.log_softmax(prefix.logits[owner].float(), dim=-1).gather(1, tokens[:, :1])  # [R, 1]
-    scored = mask[:, 1:].bool()  # [R, C - 1] positions whose next token is a real one
-    later = torch.zeros(scored.shape, dtype=torch.float32, device=tokens.device)
-    if scored.any():
-        logits = llm.get_output_embeddings()(hidden[:, :-1][scored]).float()  # [S, V]
-        later[scored] = F.log_softmax(logits, dim=-1).gather(1, tokens[:, 1:][scored][:, None]).squeeze(1)
-    return torch.cat([first, later], dim=1) * mask.float()
+        input_ids=ids,
+        attention_mask=attention,
+        position_ids=prefix.position[rows] + 1 + offset,
+        cache=cache,
+        use_cache=True,
+    ).last_hidden_state  # [rows, width, d]
+    out = torch.zeros(tokens.shape, dtype=torch.float32, device=tokens.device)
+    out[:, 0] = F.log_softmax(prefix.logits[owner].float(), dim=-1).gather(1, tokens[:, :1]).squeeze(1)
+    if predecessors:
+        device = tokens.device
+        logits = llm.get_output_embeddings()(hidden.flatten(0, 1)[torch.tensor(predecessors, device=device)]).float()
+        r, j = torch.tensor(later_rows, device=device), torch.tensor(later_tokens, device=device)
+        out[r, j] = F.log_softmax(logits, dim=-1).gather(1, tokens[r, j][:, None]).squeeze(1)  # [S, V] -> [S]
+    return out * continuations.attention_mask.float()
+
+
+def _continuation_rows(
+    owners: list[int], lengths: list[int], packed: bool
+) -> tuple[list[tuple[int, int]], list[int], int]:
+    """Where each continuation of prompt ``owners[r]`` and ``lengths[r]`` tokens goes: (row, start);
+    the prompt each row continues; the rows' width. ``packed``: a row per prompt, its continuations
+    in order; else a row per continuation."""
+    row_of: dict[int, int] = {}
+    fill: list[int] = []
+    prompt_of: list[int] = []
+    placed: list[tuple[int, int]] = []
+    for prompt, length in zip(owners, lengths):
+        if not packed or prompt not in row_of:
+            row_of[prompt] = len(fill)
+            fill.append(0)
+            prompt_of.append(prompt)
+        row = row_of[prompt]
+        placed.append((row, fill[row]))
+        fill[row] += length
+    return placed, prompt_of, max(fill)
