@@ -271,6 +271,27 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
     assert [o["answer"] for o in out] == ["picked up the kettle", "turned on the espresso machine"]
 
 
+def test_answers_come_back_in_the_order_asked_from_batches_of_questions_of_like_length(saved_model):
+    from types import SimpleNamespace
+
+    from dygenc.answering import Answerer, AnswerSettings
+
+    model_dir, params = saved_model
+    answerer = Answerer(model_dir, AnswerSettings.from_params(params))
+    asked = ["What was held by the person before they sat down and ate?", "What was held?"]
+    asked += ["Which machine was switched on after they stood up and walked over?", "What was put down?"]
+    batches = []
+
+    def answer_batch(batch, samples, *rest):
+        batches.append([s.question.question for s in samples])
+        return [SimpleNamespace(text=s.question.question) for s in samples]
+
+    answerer._answer_batch = answer_batch
+    samples = answerer.episode_questions(episode(), asked, "episode")
+    assert [a.text for a in answerer.answer(samples, batch_size=2)] == asked
+    assert [set(b) for b in batches] == [{"What was held?", "What was put down?"}, {asked[0], asked[2]}]
+
+
 def test_a_copy_of_the_labels_answers_alike_on_the_fast_and_the_reference_path(saved_model):
     """The episode's labels and the pointer's weights reach decoding the same way on both paths."""
     from dataclasses import replace

@@ -151,12 +151,15 @@ class Answerer:
 
         # drafts are spelled out only for a batch small enough that decoding verifies them
         drafted, plain = collator(self.draft_phrases is not None), collator(False)
-        out: list[Answer] = []
-        for start in range(0, len(asked), batch_size):
-            part = list(asked[start : start + batch_size])
-            told = translations[start : start + batch_size]
+        # questions of about the same length go together: the left padding their prefill runs stays small
+        order = sorted(range(len(asked)), key=lambda i: self.prompts.count_tokens(asked[i].question.question))
+        out: list[Answer | None] = [None] * len(asked)
+        for start in range(0, len(order), batch_size):
+            rows = order[start : start + batch_size]
+            part, told = [asked[i] for i in rows], [translations[i] for i in rows]
             collate = drafted if verifies_drafts(self.model.llm, len(part)) else plain
-            out += self._answer_batch(collate(part), part, told, choice_pointer_weight, explain)
+            for i, answer in zip(rows, self._answer_batch(collate(part), part, told, choice_pointer_weight, explain)):
+                out[i] = answer
         return out
 
     def _answer_batch(
