@@ -21,11 +21,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import functools
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -37,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from provenance import provenance
 
 from dygenc.answering import Answerer, AnswerSettings
 from dygenc.data.episodes import episode_record
@@ -190,10 +189,7 @@ def main() -> None:
     for row in rows:  # against the reference path through the API, in the same run
         row["p50_speedup"] = ref["latency_p50_ms"] / row["latency_p50_ms"]
     report = {
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine()},
-        "load_average_1min": {"start": load, "end": os.getloadavg()[0]},
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        **provenance(load),
         "model": args.model,
         "llm": params.model.llm,
         "rows": rows,

@@ -13,15 +13,12 @@ Run from the repository root after ``make demo``:
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
-import platform
-import sys
 import time
-from pathlib import Path
 from unittest import mock
 
 import torch
+from provenance import provenance
 from trained_model import add_arguments, load
 
 from dygenc.data.shards import QuestionStream
@@ -76,10 +73,7 @@ def main() -> None:
     ]
     packed, padded = rows
     report = {
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine()},
-        "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        **provenance(load_start),
         "model": args.model,
         "split": args.split,
         "batches": len(batches),

@@ -30,16 +30,16 @@ Run from the repository root (it prepares a small sample in a temporary folder u
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from provenance import provenance
 
 SETTINGS = (
     "dygenc",
@@ -226,9 +226,7 @@ def main() -> None:
             out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
             results[setting] = json.loads(out.strip().splitlines()[-1])
     report = {
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine()},
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        **provenance(),
         "batch_size": BATCH,
         "results": results,
     }
