@@ -46,22 +46,23 @@ def main() -> None:
     seconds = {name: 0.0 for name in PLACEMENTS}
     positions = {name: 0 for name in PLACEMENTS}
     difference = 0.0
+    fed: list[int] = []  # the positions of each forward of the LLM, padding included
+
+    def count(_, args, kwargs) -> None:
+        ids = kwargs.get("input_ids")
+        fed.append((kwargs["inputs_embeds"] if ids is None else ids).shape[:2].numel())
+
+    model._base.get_decoder().register_forward_pre_hook(count, with_kwargs=True)
     with torch.no_grad(), trained.autocast():
         for batch in batches:
             prefix = model.prefill(batch)
             scores = {}
             for name, packed in PLACEMENTS.items():  # alternated batch by batch: both see the same load
-                lengths = batch.choice_tokens.attention_mask.sum(1)
-                if packed:
-                    owners = batch.choice_tokens.question_of
-                    per_question = torch.zeros(batch.size, dtype=torch.long).index_add_(0, owners, lengths)
-                    positions[name] += int(per_question.max()) * len(owners.unique())
-                else:
-                    positions[name] += batch.choice_tokens.input_ids.numel()
                 with mock.patch.object(llm, "takes_custom_masks", lambda _, packed=packed: packed):
                     start = time.perf_counter()
                     scores[name] = llm.continuation_logprobs(model._base, prefix, batch.choice_tokens)
                     seconds[name] += time.perf_counter() - start
+                positions[name] += fed[-1]
             difference = max(difference, float((scores["a row per question"] - scores["a row per choice"]).abs().max()))
     rows = [
         {
