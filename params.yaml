@@ -148,6 +148,7 @@ grounding:                      # answering: the answer mapped onto its episode'
   copy_weight: 0.0              # decoding: each next token's probability mixed with a copy of the episode's labels, weighted by the graph path's node attention, with this weight (0: the LLM's alone)
 
 translation:                    # answering: labels no training episode has renamed to training labels, and back in the answer
+  inflected_actions: true       # an edge written as an inflected verb (opening, picks up) read as that action in its base form, unless a training relation (false: as written, a relation)
   objects: true                 # unseen node labels (false: the paper)
   actions: true                 # unseen actions (false: the paper)
   context_weight: 1.0           # a pair's score: text cosine + w x the share of the label's edge context the training label shares (0: cosine alone)

@@ -60,6 +60,19 @@ def scores(records: list[dict]) -> dict[str, float | int]:
     return {"n": len(records), "accuracy": accuracy(records), "binary": accuracy(binary), "open": accuracy(opened)}
 
 
+def episodes_of(path: str, held: set[str] | None = None) -> list[dict]:
+    """The episodes of a JSONL file, only those of ``held`` where given."""
+    lines = Path(path).read_text(encoding="utf-8").splitlines()
+    episodes = [json.loads(line) for line in lines if line.strip()]
+    return [e for e in episodes if held is None or e["episode_id"] in held]
+
+
+def answered(answerer: Answerer, params, episodes: list[dict], path: str) -> list[dict]:
+    """Every question of ``episodes`` answered through the answering path, as evaluation records."""
+    samples = [s for i, e in enumerate(episodes) for s in answerer.episode_questions(e, None, f"{path} line {i + 1}")]
+    return predictions(answerer, samples, None, params)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="artifacts/model")
@@ -76,16 +89,11 @@ def main() -> None:
     answerer = Answerer(args.model, AnswerSettings.from_params(params))
     result: dict[str, dict] = {}
     for path in args.episodes:
-        lines = Path(path).read_text(encoding="utf-8").splitlines()
-        episodes = [json.loads(line) for line in lines if line.strip()]
-        episodes = [e for e in episodes if held is None or e["episode_id"] in held]
+        episodes = episodes_of(path, held)
         result[path] = {}
         for view, rewrite in VIEWS.items():
             shown = [{**e, "frames": [rewrite(f) for f in e["frames"]]} if rewrite else e for e in episodes]
-            samples = [
-                s for i, e in enumerate(shown) for s in answerer.episode_questions(e, None, f"{path} line {i + 1}")
-            ]
-            records = predictions(answerer, samples, None, params)
+            records = answered(answerer, params, shown, path)
             edges = sum(len(f["edges"]) for e in shown for f in e["frames"])
             frames = sum(len(e["frames"]) for e in shown)
             result[path][view] = {

@@ -229,7 +229,9 @@ def test_explain_names_the_node_and_the_attended_frames(saved_model):
     from dygenc.params import TranslationParams
 
     model_dir, params = saved_model
-    untranslated = TranslationParams(objects=False, actions=False, context_weight=0.0, choices=False)
+    untranslated = TranslationParams(
+        inflected_actions=False, objects=False, actions=False, context_weight=0.0, choices=False
+    )
     answerer = Answerer(model_dir, replace(AnswerSettings.from_params(params), translation=untranslated))
     ep = fetching()
     (plain,) = answerer.answer_episode(ep)
@@ -262,7 +264,9 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
         grounding=GroundingParams(
             enabled=True, min_similarity=-1.0, pointer_weight=0.0, actions=True, absent_labels=True, copy_weight=0.0
         ),
-        translation=TranslationParams(objects=False, actions=False, context_weight=0.0, choices=False),
+        translation=TranslationParams(
+            inflected_actions=False, objects=False, actions=False, context_weight=0.0, choices=False
+        ),
     )
     answerer = Answerer(model_dir, settings)
     answerer.prompts.decode = lambda ids: ["picked up the teapot", "turned on the coffee maker"][: len(ids)]
@@ -272,12 +276,16 @@ def test_grounding_turns_every_answer_into_a_label_of_its_episode(saved_model):
 
 
 def test_answers_come_back_in_the_order_asked_from_batches_of_questions_of_like_length(saved_model):
+    from dataclasses import replace
     from types import SimpleNamespace
 
     from dygenc.answering import Answerer, AnswerSettings
 
     model_dir, params = saved_model
-    answerer = Answerer(model_dir, AnswerSettings.from_params(params))
+    settings = AnswerSettings.from_params(params)
+    # the episode's "switching on" read as an action would be translated, and the questions with it
+    settings = replace(settings, translation=replace(settings.translation, inflected_actions=False))
+    answerer = Answerer(model_dir, settings)
     asked = ["What was held by the person before they sat down and ate?", "What was held?"]
     asked += ["Which machine was switched on after they stood up and walked over?", "What was put down?"]
     batches = []
@@ -322,7 +330,10 @@ def test_an_episode_of_unseen_labels_is_asked_in_training_labels_and_answered_in
     assert set(translated["objects"]) == {"espresso machine", "kettle", "stove"}
     assert set(translated["objects"].values()) <= set(config["object_contexts"])
     assert len(set(translated["objects"].values())) == 3
-    assert list(translated["actions"]) == ["fetch"] and translated["actions"]["fetch"] in config["action_contexts"]
+    # "switching on", written as people write an action, is read as "switch on", unseen in training too
+    assert translated["inflected"] == {"switching on": "switch on"}
+    assert sorted(translated["actions"]) == ["fetch", "switch on"]
+    assert set(translated["actions"].values()) <= set(config["action_contexts"])
     # what a trained model would say about the episode it was asked: in the training labels
     kettle, fetch = translated["objects"]["kettle"], translated["actions"]["fetch"]
     answerer.prompts.decode = lambda ids: [f"{inflect_like(fetch, 'took')} the {kettle}"] * len(ids)

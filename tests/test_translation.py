@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dygenc.data.embeddings import Embedder
-from dygenc.data.graphs import Frame, Graph, Question, inflect_like, label_contexts
+from dygenc.data.graphs import Frame, Graph, Question, base_action, inflect_like, label_contexts
 from dygenc.data.shards import QuestionSample
 from dygenc.params import TranslationParams
 from dygenc.translation import Translation, Translator, Vocabulary, pair_greedily
@@ -30,8 +30,10 @@ def embedder(tmp_path_factory):
     return Embedder("sentence-transformers/all-MiniLM-L6-v2", "float64", tmp_path_factory.mktemp("cache"))
 
 
-def translator(embedder, objects=True, actions=True, weight=1.0, config=None, choices=True):
-    params = TranslationParams(objects=objects, actions=actions, context_weight=weight, choices=choices)
+def translator(embedder, objects=True, actions=True, weight=1.0, config=None, choices=True, inflected=True):
+    params = TranslationParams(
+        inflected_actions=inflected, objects=objects, actions=actions, context_weight=weight, choices=choices
+    )
     vocabulary = {"object_contexts": OBJECTS, "action_contexts": ACTIONS, "relation_labels": RELATIONS}
     return Translator.for_model(embedder, params, vocabulary if config is None else config)
 
@@ -185,9 +187,52 @@ def test_an_answer_in_training_labels_is_told_in_the_episodes_own():
     assert beside.restore("opening a bag", "bag") == "opening a tote"
 
 
+def test_an_edge_written_as_an_inflected_verb_is_an_action_in_its_base_form_unless_a_training_relation():
+    relations = [*RELATIONS, "sitting on"]
+    assert base_action("opening", relations) == "open"
+    assert base_action("picks up", relations) == "pick up"
+    assert base_action("Putting down", relations) == "put down"
+    assert base_action("closed", relations) == "close"
+    # training relations, actions already in the base form, relations that are no verb form
+    for label in ("holding", "sitting on", "open", "turn on", "near", "in_front_of", "behind"):
+        assert base_action(label, relations) is None, label
+    # a participle before a word that is no particle is a relation (*covered by*, *opening now*)
+    assert base_action("covered by", relations) is None and base_action("opening now", relations) is None
+
+
+def test_a_scene_written_in_inflected_verbs_is_asked_in_the_training_actions(embedder):
+    """A person writes *opening*, *taking* and *reading* where training edges carry *open*, *take*:
+    the first two are training actions once read in the base form, the third a verb that is not and
+    is translated as any unseen action; *holding* is a training relation and stays."""
+    nodes = ("person", "door", "book")
+    frames = [
+        Frame("0", 0.0, Graph(nodes, ((0, 1, "opening"),))),
+        Frame("1", 1.0, Graph(nodes, ((0, 2, "holding, taking"),))),
+        Frame("2", 2.0, Graph(nodes, ((0, 2, "holding, reading"),))),
+    ]
+    q = Question("q0", "What did they do after opening the door?", "Took the book.")
+    sample = QuestionSample("e0", q, frames, [0.0, 0.5, 1.0], [np.zeros((3, 2), dtype=np.float32)] * 3)
+    (asked,), (translation,) = translator(embedder)([sample])
+    assert translation.inflected == {"opening": "open", "reading": "read", "taking": "take"}
+    assert set(translation.actions) == {"read"} and translation.actions["read"] in ACTIONS
+    known = translation.actions["read"]
+    assert [f.graph.edges for f in asked.frames] == [
+        ((0, 1, "open"),),
+        ((0, 2, "holding, take"),),
+        ((0, 2, f"holding, {known}"),),
+    ]
+    assert asked.question.question == q.question  # the question's own words are the verbs' forms already
+    # the explanation names the action as the episode's edges write it; an answer is told in its verbs
+    assert translation.action("open") == "opening" and translation.action(known) == "reading"
+    assert translation.restore(f"{inflect_like(known, 'took').capitalize()} the book.", "book") == "Read the book."
+    # switched off, the inflected labels stay relations the model never saw
+    off = translator(embedder, inflected=False).translation(frames)
+    assert not off.inflected and set(off.actions) == set()
+
+
 def test_switched_off_it_leaves_the_episode_as_it_is(embedder):
     sample = wiping()
-    off = translator(embedder, objects=False, actions=False)
+    off = translator(embedder, objects=False, actions=False, inflected=False)
     assert not off
     (asked,), (translation,) = off([sample])
     assert asked is sample and not translation

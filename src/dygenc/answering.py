@@ -271,7 +271,11 @@ class Answerer:
                     "anchor": {"clause": split_anchor(sample.question.question)[1], "frames": answer.anchor_frames}
                     if answer.anchor_frames
                     else None,
-                    "translated": {"objects": answer.translation.objects, "actions": answer.translation.actions},
+                    "translated": {
+                        "inflected": answer.translation.inflected,
+                        "objects": answer.translation.objects,
+                        "actions": answer.translation.actions,
+                    },
                 }
             out.append(record)
         return out

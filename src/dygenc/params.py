@@ -160,6 +160,7 @@ class GroundingParams:
 
 @dataclass
 class TranslationParams:
+    inflected_actions: bool
     objects: bool
     actions: bool
     context_weight: float

@@ -2,8 +2,11 @@
 translated back: how a model trained on the sample's 36 objects and 17 actions answers about a
 kettle, or a whiteboard that was *wiped*.
 
-A node label of an episode that no training episode has (``translation.objects``), and an action
-no training episode has (``translation.actions``), is renamed in the episode's graphs, questions
+An edge written as an inflected verb (*opening*, *picks up*; ``translation.inflected_actions``) is
+first read as the action in its base form, the form training edges carry it in, unless it is a
+training relation (*holding*). A node label of an episode that no training episode has
+(``translation.objects``), and an action no training episode has (``translation.actions``), is
+then renamed in the episode's graphs, questions
 and choices to a training label of its kind that the episode does not use, each unseen label to a
 distinct one, the best pairs first. A pair's score is the text encoder's cosine of the two labels
 plus ``translation.context_weight`` times how much of what the unseen label is seen with on the
@@ -34,19 +37,21 @@ import numpy as np
 
 from dygenc.data.embeddings import Embedder
 from dygenc.data.graphs import (
+    EDGE_LABEL_SEPARATOR,
+    PARTICLES,
     Frame,
+    base_action,
     episode_labels,
     label_contexts,
     normalize_answer,
     rename_text,
+    renamed_graph,
     verb_lemmas,
 )
 from dygenc.data.renaming import rename_sample, renamed_words
 from dygenc.data.shards import QuestionSample
 from dygenc.grounding import ARTICLES, GroundedAnswer, Grounder, LabelAttention, Match, with_verb
 from dygenc.params import TranslationParams
-
-PARTICLES = frozenset({"down", "up", "on", "onto", "off", "in", "into", "out", "from", "through", "at", "with", "away"})
 
 
 def pair_greedily(similarity: np.ndarray, groups: Sequence[str] | None = None) -> list[tuple[int, int]]:
@@ -69,21 +74,26 @@ class Translation:
     """One episode's renaming into the training vocabulary: unseen node label -> training label
     (``objects``), unseen action -> training action (``actions``); and for its choices alone, the
     unseen objects and verbs they name that the episode does not have (``choice_objects``,
-    ``choice_actions``); ``kept``: the episode's labels it leaves as they are."""
+    ``choice_actions``); ``kept``: the episode's labels it leaves as they are; ``inflected``: the
+    edge labels written as inflected verbs -> their base forms, read before the rest (the actions
+    ``actions`` renames are those base forms)."""
 
     objects: dict[str, str]
     actions: dict[str, str]
     choice_objects: dict[str, str] = field(default_factory=dict)
     choice_actions: dict[str, str] = field(default_factory=dict)
     kept: frozenset[str] = frozenset()
+    inflected: dict[str, str] = field(default_factory=dict)
 
     def __bool__(self) -> bool:
-        return bool(self.objects or self.actions or self.choice_objects or self.choice_actions)
+        return bool(self.objects or self.actions or self.choice_objects or self.choice_actions or self.inflected)
 
     def apply(self, sample: QuestionSample) -> QuestionSample:
         """The question in training labels: graphs, question, answer and choices."""
         if not self:
             return sample
+        if self.inflected:
+            sample = dataclasses.replace(sample, frames=base_forms(sample.frames, self.inflected))
         renamed = rename_sample(sample, self.objects, self.actions, whole_actions=True)
         if not (self.choice_objects or self.choice_actions):
             return renamed
@@ -97,9 +107,14 @@ class Translation:
         return back.get(label, label) if label is not None else None
 
     def action(self, label: str | None) -> str | None:
-        """The episode's own action of a training action the translation put in its place."""
+        """The episode's own action of a training action the translation put in its place, as its
+        edges write it."""
+        if label is None:
+            return None
         back = {known: own for own, known in self.actions.items()}
-        return back.get(label, label) if label is not None else None
+        written = {base: own for own, base in self.inflected.items()}
+        own = back.get(label, label)
+        return written.get(own, own)
 
     def restore(self, answer: str, label: str | None = None) -> str:
         """An answer in training labels told in the episode's own: its objects renamed back, and a
@@ -144,6 +159,13 @@ class Translation:
 NO_TRANSLATION = Translation({}, {})
 
 
+def base_forms(frames: Sequence[Frame], inflected: dict[str, str]) -> list[Frame]:
+    """``frames`` with each edge label part of ``inflected`` in its base form."""
+    if not inflected:
+        return list(frames)
+    return [Frame(f.frame_id, f.t, renamed_graph(f.graph, {}, inflected)) for f in frames]
+
+
 class Translator:
     """Translates episodes into a model's training vocabulary (:class:`Translation`)."""
 
@@ -172,13 +194,15 @@ class Translator:
         return cls(embedder, params, config["object_contexts"], config["action_contexts"], config["relation_labels"])
 
     def __bool__(self) -> bool:
-        return bool(self.objects or self.actions)
+        return bool(self.objects or self.actions or self.params.inflected_actions)
 
     def translation(self, frames: Sequence[Frame], choices: Sequence[str] = ()) -> Translation:
         """The translation of an episode's graph sequence, and of what its question's ``choices``
         name beyond it. A distractor naming a thing the episode lacks would otherwise keep its unseen
         word while the right choice is asked in a training one: it takes a training label too, one
         the episode's translation leaves free, by its words alone (the episode shows nothing of it)."""
+        inflected = self.inflected_actions(frames)
+        frames = base_forms(frames, inflected)
         objects, actions = label_contexts(frames, self.relations)
         labels = episode_labels(frames) if self.objects else []
         own_objects = self._pair({label: objects.get(label, set()) for label in labels}, self.objects)
@@ -190,7 +214,17 @@ class Translator:
             self._pair(outside_objects, self.objects, taken={*labels, *own_objects.values()}),
             self._pair(outside_verbs, self.actions, taken={*actions, *own_actions.values()}, by_verb=True),
             frozenset(label for label in labels if label not in own_objects),
+            inflected,
         )
+
+    def inflected_actions(self, frames: Sequence[Frame]) -> dict[str, str]:
+        """The episode's edge labels written as inflected verbs -> their base forms
+        (:func:`~dygenc.data.graphs.base_action`, given the training relations); none with
+        ``translation.inflected_actions`` off."""
+        if not self.params.inflected_actions:
+            return {}
+        parts = {p for f in frames for *_, joined in f.graph.edges for p in joined.split(EDGE_LABEL_SEPARATOR)}
+        return {part: base for part in sorted(parts) if (base := base_action(part, self.relations))}
 
     def __call__(self, samples: Sequence[QuestionSample]) -> tuple[list[QuestionSample], list[Translation]]:
         """The questions in training labels, with each one's translation (of its own frames and choices)."""

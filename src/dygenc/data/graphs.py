@@ -160,6 +160,39 @@ def names_action(label: str, relations: Collection[str]) -> bool:
     return bool(first) and label not in relations and "_" not in label and first.lower() in verb_lemmas(first)
 
 
+# the words that may follow an action's verb on an edge (*put down*, *turn on*, *drink from*)
+PARTICLES = frozenset({"down", "up", "on", "onto", "off", "in", "into", "out", "from", "through", "at", "with", "away"})
+INFLECTED_TAGS = ("VBG", "VBZ", "VBD")  # the verb forms people and perception write actions in
+
+
+def base_action(label: str, relations: Collection[str]) -> str | None:
+    """The base form of an edge label written as an inflected verb with any particles (*opening*:
+    open, *picks up*: pick up, *closed*: close), as a person or a perception model writes an action
+    the training edges carry in the base form; None for a label that is one of ``relations``
+    (*holding*, *sitting on* stay relations), already an action, joined by "_", or no verb form."""
+    words = label.split()
+    if not words or label in relations or "_" in label or names_action(label, relations):
+        return None
+    if any(word.lower() not in PARTICLES for word in words[1:]):
+        return None
+    first = words[0].lower()
+    for lemma in verb_lemmas(first):
+        forms = getAllInflections(lemma, "VERB")
+        if any(first in forms.get(tag, ()) for tag in INFLECTED_TAGS):
+            return " ".join([lemma, *words[1:]])
+    return None
+
+
+def renamed_graph(graph: Graph, objects: dict[str, str], edges: dict[str, str]) -> Graph:
+    """``graph`` with its node labels renamed by ``objects`` and each part of a joined edge label
+    (*holding, take*) by ``edges``; its structure stays, so its Laplacian PE stays valid."""
+    renamed = tuple(
+        (s, d, EDGE_LABEL_SEPARATOR.join(edges.get(p, p) for p in label.split(EDGE_LABEL_SEPARATOR)))
+        for s, d, label in graph.edges
+    )
+    return Graph(tuple(objects.get(n, n) for n in graph.nodes), renamed if edges else graph.edges)
+
+
 def action_edges(
     frames: Sequence[Frame], relations: Collection[str], target: str | None = None
 ) -> list[tuple[int, str]]:

@@ -22,13 +22,12 @@ import numpy as np
 from lemminflect import getAllInflections
 
 from dygenc.data.graphs import (
-    EDGE_LABEL_SEPARATOR,
     Frame,
-    Graph,
     action_edges,
     episode_labels,
     inflect_like,
     rename_text,
+    renamed_graph,
     verb_forms,
     verb_lemmas,
 )
@@ -80,14 +79,6 @@ def rename_sample(
     follow (:func:`renamed_words`)."""
     words = renamed_words(objects, actions, whole_actions)
     edges = {old: new if whole_actions else " ".join([new, *old.split()[1:]]) for old, new in actions.items()}
-
-    def graph(g: Graph) -> Graph:
-        renamed = tuple(
-            (s, d, EDGE_LABEL_SEPARATOR.join(edges.get(p, p) for p in label.split(EDGE_LABEL_SEPARATOR)))
-            for s, d, label in g.edges
-        )
-        return Graph(tuple(objects.get(n, n) for n in g.nodes), renamed if edges else g.edges)
-
     q = sample.question
     question = replace(
         q,
@@ -95,7 +86,7 @@ def rename_sample(
         answer=rename_text(q.answer, words) if q.answer else q.answer,
         choices=[rename_text(c, words) for c in q.choices],
     )
-    frames = [Frame(f.frame_id, f.t, graph(f.graph)) for f in sample.frames]
+    frames = [Frame(f.frame_id, f.t, renamed_graph(f.graph, objects, edges)) for f in sample.frames]
     return replace(sample, frames=frames, question=question)
 
 

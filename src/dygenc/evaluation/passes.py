@@ -150,6 +150,7 @@ def evaluate_split(
             **grounding_report(records),
         },
         "translation": {
+            "inflected_actions": params.translation.inflected_actions,
             "objects": bool(answerer.translator.objects),
             "actions": bool(answerer.translator.actions),
             "translated": sum(r["translated"] for r in records) / n,

@@ -379,7 +379,7 @@ def draft_share(rows: int) -> int:
 
 def verifies_drafts(llm: nn.Module, rows: int) -> bool:
     """Whether decoding ``rows`` rows at once verifies drafts: its attention takes the tries' masks
-    and each row has room for trie nodes (none beyond ``DRAFT_TOKENS`` rows)."""
+    and each row has room for trie nodes (none beyond ``DRAFT_TOKENS // 2`` rows)."""
     return takes_custom_masks(llm) and draft_share(rows) > 0
 
 
@@ -601,7 +601,7 @@ def continuation_logprobs(llm: nn.Module, prefix: Prefix, continuations: Continu
         logits = llm.get_output_embeddings()(hidden.flatten(0, 1)[torch.tensor(predecessors, device=device)]).float()
         r, j = torch.tensor(later_rows, device=device), torch.tensor(later_tokens, device=device)
         out[r, j] = F.log_softmax(logits, dim=-1).gather(1, tokens[r, j][:, None]).squeeze(1)  # [S, V] -> [S]
-    return out * continuations.attention_mask.float()
+    return out
 
 
 def _continuation_rows(
