@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-from pathlib import Path
 
 from lemminflect import getInflection
 from sparse_scenes import answered, episodes_of, scores
@@ -66,7 +64,6 @@ def main() -> None:
     args = parser.parse_args()
     params = load_params(args.params)
     settings = AnswerSettings.from_params(params)
-    relations = frozenset(json.loads((Path(args.model) / "config.json").read_text())["relation_labels"])
     answerers = {
         switch: Answerer(
             args.model,
@@ -76,6 +73,7 @@ def main() -> None:
         )
         for switch in (True, False)
     }
+    relations = answerers[True].translator.relations  # the model's training relations, as translation reads them
     result: dict[str, dict] = {}
     for path in args.episodes:
         episodes = episodes_of(path)
